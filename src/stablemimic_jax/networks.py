@@ -1,0 +1,274 @@
+"""StableMimic actor-critic networks (flax.linen), Gaussian action helpers, observation normalization.
+
+Observation layout (produced by the environment):
+
+* actor obs, 884 = ``HISTORY`` (4) frames x ``FRAME`` (221), frames ordered oldest -> newest; each
+  frame is ``[command 64 | get-up slots 64 (always zero) | proprio 93]`` with proprio =
+  base angular velocity 3, projected gravity 3, joint pos 29, joint vel 29, previous action 29;
+* gate obs, 372 = the proprio part of the 4 frames (``gate_obs_from_actor_obs``): the gate decides
+  between tracking and recovery from the robot's own state only, never from the command;
+* critic obs, 1428 (privileged, asymmetric critic).
+
+Policy (the paper's "MoE actor"): a motion expert and a recovery expert (each 884 -> 512 -> 256 ->
+128 -> 29, ELU), a gate (372 -> 128 -> 64 -> 2, ELU) whose weights ``w = softmax(z / tau)`` blend
+the expert means, ``mu = w_motion * mu_motion + w_recovery * mu_recovery``, and one shared learned
+scalar log-std. Gate index 0 is the motion (tracking) expert, index 1 the recovery expert.
+
+Parameter counts (exact; asserted in ``tests/test_networks.py``):
+
+* motion expert = recovery expert = 884*512+512 + 512*256+256 + 256*128+128 + 128*29+29 = 621,085;
+* gate = 372*128+128 + 128*64+64 + 64*2+2 = 56,130;
+* std = 1 (one scalar log-std shared by the 29 action dims);
+* MoE actor = 2*621,085 + 56,130 + 1 = 1,298,301, equal to the paper's 1,298,301 (the paper's
+  count therefore also implies a scalar std: a 29-D std would give 1,298,329);
+* Single-MLP ablation actor 884 -> 1024 -> 512 -> 256 -> 29 = 1,569,821 weights and biases + 1 std
+  = 1,569,822, i.e. 28 fewer than the paper's 1,569,850. The paper's number is exactly
+  1,569,821 + 29, i.e. it counts a 29-D (per-action) std for this ablation; we keep the same
+  scalar std as the MoE actor so that the ablation changes only the mean network;
+* critic 1428 -> 512 -> 256 -> 128 -> 1 = 731,648 + 131,328 + 32,896 + 129 = 896,001, equal to the
+  paper's 896,001.
+
+Action distribution: a diagonal Gaussian with the shared std, no tanh squashing (actions are
+joint-target offsets and the environment clips nothing).
+
+Observation normalization reuses ``brax.training.acme.running_statistics`` unchanged (checked
+against brax 0.14.2 on jax 0.11.2, pmap-free path ``pmap_axis_name=None``): normalizer params are
+``{"actor": RunningStatisticsState, "critic": RunningStatisticsState}``, created and updated by the
+two thin wrappers below and applied with ``running_statistics.normalize(obs, state)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from brax.training.acme import running_statistics
+
+Params = Mapping[str, Any]
+NormalizerParams = dict[str, running_statistics.RunningStatisticsState]
+
+HISTORY = 4
+COMMAND_DIM = 64
+GETUP_DIM = 64
+PROPRIO_DIM = 93
+FRAME = COMMAND_DIM + GETUP_DIM + PROPRIO_DIM  # 221
+ACTOR_OBS = HISTORY * FRAME  # 884
+GATE_OBS = HISTORY * PROPRIO_DIM  # 372
+CRITIC_OBS = 1428
+ACTION = 29
+
+GATE_MOTION = 0  # gate weight index of the motion (tracking) expert
+GATE_RECOVERY = 1  # gate weight index of the recovery expert
+
+PAPER_MOE_ACTOR_PARAMS = 1_298_301
+PAPER_MLP_ACTOR_PARAMS = 1_569_850
+PAPER_CRITIC_PARAMS = 896_001
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def gate_obs_from_actor_obs(obs: jax.Array) -> jax.Array:
+    """Proprio part of the 4 history frames: ``(..., 884) -> (..., 372)``, oldest frame first."""
+    if obs.shape[-1] != ACTOR_OBS:
+        raise ValueError(f"actor obs must have last dim {ACTOR_OBS}, got {obs.shape}")
+    frames = obs.reshape(*obs.shape[:-1], HISTORY, FRAME)
+    return frames[..., COMMAND_DIM + GETUP_DIM:].reshape(*obs.shape[:-1], GATE_OBS)
+
+
+class MLP(nn.Module):
+    """Dense layers with ELU after every hidden layer and a linear output layer."""
+
+    hidden_sizes: Sequence[int]
+    output_size: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, size in enumerate(self.hidden_sizes):
+            x = nn.elu(nn.Dense(size, name=f"hidden_{i}")(x))
+        return nn.Dense(self.output_size, name="output")(x)
+
+
+class MoEActor(nn.Module):
+    """StableMimic mixture-of-experts actor: gate-blended motion/recovery expert means.
+
+    ``__call__(obs) -> (mean, log_std, aux)`` with ``mean`` ``(..., 29)``, ``log_std`` the shared
+    scalar (shape ``()``, broadcasts against ``mean``) and ``aux``:
+
+    * ``gate_weights`` ``(..., 2)``: ``softmax(z / tau)``, index 0 motion, 1 recovery;
+    * ``gate_logits`` ``(..., 2)``: the temperature-scaled logits ``z / tau``, so that
+      ``gate_weights == softmax(gate_logits)`` (the gate cross-entropy is computed from them);
+    * ``expert_means`` ``(..., 2, 29)``: ``[mu_motion, mu_recovery]``.
+    """
+
+    action_dim: int = ACTION
+    expert_hidden: Sequence[int] = (512, 256, 128)
+    gate_hidden: Sequence[int] = (128, 64)
+    gate_tau: float = 1.0
+    init_std: float = 1.0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+        mu_motion = MLP(self.expert_hidden, self.action_dim, name="motion_expert")(obs)
+        mu_recovery = MLP(self.expert_hidden, self.action_dim, name="recovery_expert")(obs)
+        logits = MLP(self.gate_hidden, 2, name="gate")(gate_obs_from_actor_obs(obs)) / self.gate_tau
+        weights = jax.nn.softmax(logits, axis=-1)
+        mean = weights[..., GATE_MOTION:GATE_MOTION + 1] * mu_motion \
+            + weights[..., GATE_RECOVERY:GATE_RECOVERY + 1] * mu_recovery
+        log_std = self.param("log_std", nn.initializers.constant(math.log(self.init_std)), ())
+        aux = {
+            "gate_weights": weights,
+            "gate_logits": logits,
+            "expert_means": jnp.stack([mu_motion, mu_recovery], axis=-2),
+        }
+        return mean, log_std, aux
+
+
+class MLPActor(nn.Module):
+    """Single-MLP ablation actor (884 -> 1024 -> 512 -> 256 -> 29) with the same scalar log-std.
+
+    Returns ``(mean, log_std, {})`` (no gate, empty aux) so it is a drop-in for ``MoEActor``.
+    """
+
+    action_dim: int = ACTION
+    hidden: Sequence[int] = (1024, 512, 256)
+    init_std: float = 1.0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+        mean = MLP(self.hidden, self.action_dim, name="policy")(obs)
+        log_std = self.param("log_std", nn.initializers.constant(math.log(self.init_std)), ())
+        return mean, log_std, {}
+
+
+class Critic(nn.Module):
+    """Privileged value function 1428 -> 512 -> 256 -> 128 -> 1; returns values of shape ``(...)``."""
+
+    hidden: Sequence[int] = (512, 256, 128)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return MLP(self.hidden, 1, name="value")(obs)[..., 0]
+
+
+@dataclasses.dataclass(frozen=True)
+class Networks:
+    """Actor and critic modules plus pure functions over ``params = {"actor": ..., "critic": ...}``.
+
+    ``params[...]`` are the modules' ``"params"`` collections (no ``{"params": ...}`` wrapper).
+    Frozen and hashable: close over it or pass it as a static argument to ``jax.jit``.
+    """
+
+    kind: str
+    actor: nn.Module
+    critic: nn.Module
+    init: Callable[[jax.Array], dict[str, Any]]
+    actor_apply: Callable[[Params, jax.Array], tuple[jax.Array, jax.Array, dict[str, jax.Array]]]
+    critic_apply: Callable[[Params, jax.Array], jax.Array]
+
+
+def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.0) -> Networks:
+    """Build the ``"moe"`` (StableMimic) or ``"mlp"`` (Single-MLP ablation) actor and the critic."""
+    if kind == "moe":
+        actor: nn.Module = MoEActor(gate_tau=gate_tau, init_std=init_std)
+    elif kind == "mlp":
+        actor = MLPActor(init_std=init_std)
+    else:
+        raise ValueError(f"unknown network kind {kind!r} (expected 'moe' or 'mlp')")
+    critic = Critic()
+
+    def init(rng: jax.Array) -> dict[str, Any]:
+        actor_rng, critic_rng = jax.random.split(rng)
+        return {
+            "actor": actor.init(actor_rng, jnp.zeros((1, ACTOR_OBS)))["params"],
+            "critic": critic.init(critic_rng, jnp.zeros((1, CRITIC_OBS)))["params"],
+        }
+
+    def actor_apply(params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+        return actor.apply({"params": params["actor"]}, obs)
+
+    def critic_apply(params: Params, obs: jax.Array) -> jax.Array:
+        return critic.apply({"params": params["critic"]}, obs)
+
+    return Networks(kind, actor, critic, init, actor_apply, critic_apply)
+
+
+def param_count(tree: Any) -> int:
+    """Total number of scalars in a pytree of arrays."""
+    return sum(int(math.prod(jnp.shape(leaf))) for leaf in jax.tree_util.tree_leaves(tree))
+
+
+def summary(params: Params) -> str:
+    """Table of parameter counts per actor part (experts, gate, std / MLP), actor, critic, total."""
+    rows = [(f"actor/{name}", param_count(sub)) for name, sub in params["actor"].items()]
+    rows += [("actor (total)", param_count(params["actor"])),
+             ("critic", param_count(params["critic"])),
+             ("total", param_count(params))]
+    width = max(len(name) for name, _ in rows)
+    lines = [f"{'part':<{width}}  {'params':>10}", "-" * (width + 12)]
+    lines += [f"{name:<{width}}  {count:>10,}" for name, count in rows]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Diagonal Gaussian with a shared (scalar or per-dim) log-std; no squashing.
+# ---------------------------------------------------------------------------------------------
+
+def log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+    """Log-density of ``action`` under N(mean, exp(log_std)^2), summed over the last (action) axis."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * _LOG_2PI, axis=-1)
+
+
+def entropy(log_std: jax.Array, action_dim: int = ACTION) -> jax.Array:
+    """Differential entropy summed over ``action_dim`` dims (scalar for a scalar ``log_std``)."""
+    log_std = jnp.broadcast_to(log_std, jnp.broadcast_shapes(jnp.shape(log_std), (action_dim,)))
+    return jnp.sum(log_std + 0.5 * (_LOG_2PI + 1.0), axis=-1)
+
+
+def sample(rng: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Draw ``mean + exp(log_std) * eps`` with ``eps ~ N(0, I)`` of ``mean``'s shape."""
+    return mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, mean.dtype)
+
+
+def kl_diag_gaussian(mean_old: jax.Array, log_std_old: jax.Array,
+                     mean_new: jax.Array, log_std_new: jax.Array) -> jax.Array:
+    """Per-sample KL(old || new) summed over action dims (rsl_rl's adaptive-lr KL).
+
+    ``sum_i log(s_new/s_old) + (s_old^2 + (mu_old - mu_new)^2) / (2 s_new^2) - 1/2``; log-stds
+    broadcast against the means (scalar, ``(..., 1)`` or ``(..., A)``).
+    """
+    shape = jnp.broadcast_shapes(mean_old.shape, mean_new.shape)
+    lso = jnp.broadcast_to(log_std_old, shape)
+    lsn = jnp.broadcast_to(log_std_new, shape)
+    per_dim = lsn - lso + (jnp.exp(2.0 * lso) + (mean_old - mean_new) ** 2) / (2.0 * jnp.exp(2.0 * lsn)) - 0.5
+    return jnp.sum(per_dim, axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Observation normalization (brax running statistics, pmap-free).
+# ---------------------------------------------------------------------------------------------
+
+def init_normalizer_params(std_eps: float = 0.0, mode: str = "welford") -> NormalizerParams:
+    """Fresh ``{"actor", "critic"}`` running statistics (mean 0, std 1: identity until updated).
+
+    ``std_eps`` is added to the variance before the square root (brax semantics); ``mode`` is
+    ``"welford"`` (exact running moments) or ``"ema"`` (rsl_rl's EmpiricalNormalization rate).
+    """
+    return {
+        "actor": running_statistics.init_state(jnp.zeros((ACTOR_OBS,)), std_eps=std_eps, mode=mode),
+        "critic": running_statistics.init_state(jnp.zeros((CRITIC_OBS,)), std_eps=std_eps, mode=mode),
+    }
+
+
+def update_normalizer_params(normalizer_params: NormalizerParams, actor_obs: jax.Array,
+                             critic_obs: jax.Array) -> NormalizerParams:
+    """Update both running statistics with a batch (any leading dims, e.g. ``(T, B, obs)``)."""
+    return {
+        "actor": running_statistics.update(normalizer_params["actor"], actor_obs, pmap_axis_name=None),
+        "critic": running_statistics.update(normalizer_params["critic"], critic_obs, pmap_axis_name=None),
+    }
