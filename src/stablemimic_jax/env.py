@@ -31,7 +31,7 @@ from mujoco import mjx
 
 from stablemimic_jax import g1
 from stablemimic_jax import math as M
-from stablemimic_jax.config import EnvConfig, KernelConfig
+from stablemimic_jax.config import EnvConfig, KernelConfig, RewardConfig
 from stablemimic_jax.motion import MotionLibrary
 from stablemimic_jax.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
 
@@ -100,7 +100,8 @@ class State:
 
     @property
     def obs(self) -> jax.Array:
-        return self.actor_hist.reshape(-1)
+        """The 884-D actor observation (history flattened oldest first); works batched too."""
+        return self.actor_hist.reshape(self.actor_hist.shape[:-2] + (-1,))
 
 
 class G1Env:
@@ -441,8 +442,7 @@ class G1Env:
         # ---- reward of the active regime (pre-switch regime: the action was taken in it)
         rc = cfg.rewards
         alpha = jnp.clip(trans_steps * self.dt / cfg.regime.transition_seconds, 0.0, 1.0)
-        task = jnp.where(in_track, rc.lambda_cmd * k_cmd,
-                         jnp.where(in_rec, rc.lambda_get * k_get, alpha * rc.lambda_trans * k_cmd))
+        task = task_reward(regime, alpha, k_cmd, k_get, rc)
         action_rate = jnp.sum(jnp.square(action - state.last_action))
         q = data.qpos[7:]
         limit = jnp.sum(jnp.maximum(q - self.soft_hi, 0.0) + jnp.maximum(self.soft_lo - q, 0.0))
@@ -573,12 +573,20 @@ def tracking_kernel(view: dict, ref: dict, kc: KernelConfig, anchor: int, height
     return kernel_from_errors(kernel_errors(view, ref, anchor, height_only), kc)
 
 
+def task_reward(regime, alpha, k_cmd, k_get, rc: RewardConfig):
+    """Successor-state task reward of the regime the action was taken in:
+    tracking lambda_cmd K_cmd; recovery lambda_get K_get (command term zero);
+    transition alpha_t lambda_trans K_cmd."""
+    return jnp.where(regime == TRACKING, rc.lambda_cmd * k_cmd,
+                     jnp.where(regime == RECOVERY, rc.lambda_get * k_get, alpha * rc.lambda_trans * k_cmd))
+
+
 def gate_target_of(regime, alpha, recovered_like):
     """Gate target y_t = (w_motion, w_recovery): tracking (1,0), recovery (0,1), transition
     linear in alpha; a recovered-like reset keeps (1,0)."""
     rec = jnp.where(regime == TRACKING, 0.0, jnp.where(regime == RECOVERY, 1.0, 1.0 - alpha))
     rec = jnp.where(recovered_like, 0.0, rec)
-    return jnp.stack([1.0 - rec, rec])
+    return jnp.stack([1.0 - rec, rec]).astype(jnp.float32)
 
 
 def critic_body_features(view: dict, cmd: dict, get: dict, anchor: int) -> jax.Array:

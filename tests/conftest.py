@@ -1,0 +1,57 @@
+"""Shared, session-scoped fixtures: real LAFAN1 clips from ../shared, one compiled env batch.
+
+Each new MJX batch shape is a fresh compile (tens of seconds on 2 CPU cores), so every env test
+shares the one `env_batch` fixture below.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BATCH = 4
+
+
+def lafan_dir() -> Path:
+    env = os.environ.get("STABLEMIMIC_LAFAN_DIR")
+    return Path(env) if env else REPO.parent / "shared" / "data" / "lafan1_g1"
+
+
+@pytest.fixture(scope="session")
+def lafan() -> Path:
+    d = lafan_dir()
+    if not (d / "dance1_subject1.csv").exists():
+        pytest.skip(f"LAFAN1 G1 clips not found in {d} (set STABLEMIMIC_LAFAN_DIR)")
+    return d
+
+
+@pytest.fixture(scope="session")
+def libraries(lafan):
+    """(command, get-up) libraries of one real dance and one real get-up clip, key bodies only."""
+    from stablemimic_jax import g1, motion
+
+    lib = lambda name: motion.MotionLibrary.from_motions(
+        [motion.convert(motion.load_csv(lafan / f"{name}.csv"), name=name)], body_names=g1.KEY_BODIES)
+    return lib("dance1_subject1"), lib("fallAndGetUp1_subject1")
+
+
+class EnvBatch:
+    """One G1Env with jitted, vmapped reset/step at batch BATCH, compiled once per session."""
+
+    def __init__(self, libraries):
+        from stablemimic_jax.env import G1Env
+
+        self.env = G1Env(*libraries)
+        self.sampler = self.env.init_sampler()
+        self.reset = jax.jit(jax.vmap(self.env.reset, in_axes=(0, None)))
+        self.step = jax.jit(jax.vmap(self.env.step, in_axes=(0, 0, None)))
+        self.state0 = self.reset(jax.random.split(jax.random.PRNGKey(0), BATCH), self.sampler)
+
+
+@pytest.fixture(scope="session")
+def env_batch(libraries) -> EnvBatch:
+    return EnvBatch(libraries)

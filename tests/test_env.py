@@ -1,0 +1,199 @@
+"""Environment tests: kernel rewards, regimes, gate targets, observations, resets, sampler."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stablemimic_jax import g1
+from stablemimic_jax import math as M
+from stablemimic_jax.config import KernelConfig, ResetConfig, RewardConfig
+from stablemimic_jax.env import (
+    COMMAND_DIM, CRITIC_DIM, FRAME_DIM, GETUP_DIM, KERNEL_TERMS, RECOVERY, TRACKING, TRANSITION,
+    gate_target_of, kernel_errors, kernel_from_errors, task_reward, tracking_kernel)
+from stablemimic_jax.networks import gate_obs_from_actor_obs
+from stablemimic_jax.sampler import BinTable, bin_probabilities, sample_frame, update_failures
+
+from conftest import BATCH
+
+KC = KernelConfig()
+ANCHOR = g1.KEY_BODIES.index(g1.ANCHOR_BODY)
+
+
+def _pose(seed=0):
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(14, 3)).astype(np.float32) * 0.3 + np.array([0.0, 0.0, 0.8], np.float32)
+    quat = rng.normal(size=(14, 4)).astype(np.float32)
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    return dict(pos=jnp.asarray(pos), quat=jnp.asarray(quat),
+                lin_vel=jnp.asarray(rng.normal(size=(14, 3)), jnp.float32),
+                ang_vel=jnp.asarray(rng.normal(size=(14, 3)), jnp.float32))
+
+
+def _normalized(view, ref, height_only):
+    return float(tracking_kernel(view, ref, KC, ANCHOR, height_only)[0]) / KC.total_weight
+
+
+# ------------------------------------------------------------------ kernel rewards
+@pytest.mark.parametrize("height_only", [False, True])
+def test_kernel_is_one_at_zero_error(height_only):
+    ref = _pose()
+    assert _normalized(ref, ref, height_only) == pytest.approx(1.0, abs=1e-5)
+
+
+@pytest.mark.parametrize("family", KERNEL_TERMS)
+def test_kernel_decreases_in_each_error(family):
+    zero = {n: jnp.zeros(()) for n in KERNEL_TERMS}
+    values = []
+    for e in (0.0, 0.05, 0.2, 1.0):
+        k, terms = kernel_from_errors({**zero, family: jnp.asarray(e)}, KC)
+        values.append(float(k))
+        # every other family still contributes its full weight
+        assert all(float(terms[n]) == 1.0 for n in KERNEL_TERMS if n != family)
+    assert values[0] == pytest.approx(KC.total_weight)
+    assert all(a > b for a, b in zip(values, values[1:])), values
+
+
+def test_kernel_decreases_with_body_offset():
+    ref = _pose()
+    prev = 1.0
+    for d in (0.01, 0.05, 0.2):
+        view = dict(ref, pos=ref["pos"].at[3].add(jnp.array([d, 0.0, 0.0])))
+        s = _normalized(view, ref, False)
+        assert s < prev
+        prev = s
+
+
+def test_recovery_kernel_invariant_to_horizontal_translation():
+    ref = _pose(1)
+    shifted = dict(ref, pos=ref["pos"] + jnp.array([0.7, -1.3, 0.0]))
+    assert _normalized(shifted, ref, True) == pytest.approx(1.0, abs=1e-5)
+    # ... but the tracking (full root position) kernel does see it,
+    assert _normalized(shifted, ref, False) < 0.95
+    # and the recovery kernel still sees a height change.
+    lifted = dict(ref, pos=ref["pos"] + jnp.array([0.0, 0.0, 0.2]))
+    assert _normalized(lifted, ref, True) < 0.97
+
+
+def test_kernel_errors_zero_for_identical_pose():
+    ref = _pose(2)
+    errs = kernel_errors(ref, ref, ANCHOR, False)
+    for n in KERNEL_TERMS:
+        assert float(errs[n]) == pytest.approx(0.0, abs=1e-6), n
+
+
+def test_command_reward_zero_during_recovery():
+    rc = RewardConfig()
+    for k_cmd in (0.0, 2.0, 5.0):
+        r = task_reward(jnp.int32(RECOVERY), 0.0, jnp.asarray(k_cmd), jnp.asarray(3.0), rc)
+        assert float(r) == pytest.approx(rc.lambda_get * 3.0)
+    assert rc.lambda_get == pytest.approx(2.5 * rc.lambda_cmd)
+    r_track = task_reward(jnp.int32(TRACKING), 1.0, jnp.asarray(4.0), jnp.asarray(3.0), rc)
+    assert float(r_track) == pytest.approx(rc.lambda_cmd * 4.0)
+    r_half = task_reward(jnp.int32(TRANSITION), 0.5, jnp.asarray(4.0), jnp.asarray(3.0), rc)
+    assert float(r_half) == pytest.approx(0.5 * rc.lambda_trans * 4.0)
+
+
+# ------------------------------------------------------------------ gate target
+def test_gate_target_per_regime_and_through_transition():
+    no = jnp.asarray(False)
+    np.testing.assert_allclose(gate_target_of(jnp.int32(TRACKING), 1.0, no), [1.0, 0.0])
+    np.testing.assert_allclose(gate_target_of(jnp.int32(RECOVERY), 0.0, no), [0.0, 1.0])
+    alphas = np.linspace(0.0, 1.0, 7)
+    ys = np.array([gate_target_of(jnp.int32(TRANSITION), a, no) for a in alphas])
+    np.testing.assert_allclose(ys[:, 0], alphas, atol=1e-6)  # linear interpolation (0,1) -> (1,0)
+    np.testing.assert_allclose(ys.sum(1), 1.0, atol=1e-6)
+    # A recovered-like reset keeps the tracking target.
+    np.testing.assert_allclose(gate_target_of(jnp.int32(RECOVERY), 0.0, jnp.asarray(True)), [1.0, 0.0])
+
+
+# ------------------------------------------------------------------ sampler
+def test_sampler_probabilities_sum_to_one_and_move_toward_failures():
+    table = BinTable.build(np.array([0, 120]), np.array([120, 80]), 50)
+    assert table.num_bins == 5  # 50+50+20 | 50+30
+    fail = jnp.zeros(table.num_bins)
+    p0 = bin_probabilities(fail, table, 0.5)
+    assert float(jnp.sum(p0)) == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(p0, np.asarray(table.length) / 200.0, atol=1e-6)  # uniform over frames
+    bins = jnp.array([1, 1, 1, 3])
+    fail = update_failures(fail, bins, jnp.ones(4, bool), jnp.array([True, True, True, False]), 0.5)
+    p1 = bin_probabilities(fail, table, 0.5)
+    assert float(jnp.sum(p1)) == pytest.approx(1.0, abs=1e-6)
+    assert float(p1[1]) > float(p0[1])
+    assert all(float(p1[b]) < float(p0[b]) for b in (0, 2, 3, 4))
+    assert float(p1[1]) <= 0.5 + float(p0[1]) * 0.5 + 1e-6  # half stays uniform
+    frames, b = jax.vmap(lambda k: sample_frame(k, p1, table))(jax.random.split(jax.random.PRNGKey(0), 4000))
+    assert np.mean(np.asarray(b) == 1) > 0.5
+    s, n = np.asarray(table.start)[np.asarray(b)], np.asarray(table.length)[np.asarray(b)]
+    assert np.all((np.asarray(frames) >= s) & (np.asarray(frames) < s + n))
+
+
+# ------------------------------------------------------------------ the compiled env
+def test_observation_sizes(env_batch):
+    s = env_batch.state0
+    assert s.obs.shape == (BATCH, 884)
+    assert gate_obs_from_actor_obs(s.obs).shape == (BATCH, 372)
+    assert s.critic_obs.shape == (BATCH, CRITIC_DIM) == (BATCH, 1428)
+
+
+def test_getup_slots_exactly_zero_with_noise_on(env_batch):
+    assert env_batch.env.cfg.noise.enabled
+    s = env_batch.step(env_batch.state0, jnp.ones((BATCH, 29)) * 0.1, env_batch.sampler)
+    frames = np.asarray(s.obs).reshape(BATCH, 4, FRAME_DIM)
+    assert np.all(frames[:, :, COMMAND_DIM:COMMAND_DIM + GETUP_DIM] == 0.0)
+    # the critic sees the get-up reference in the same slots
+    crit = np.asarray(s.critic_obs)[:, :4 * FRAME_DIM].reshape(BATCH, 4, FRAME_DIM)
+    assert np.any(crit[:, :, COMMAND_DIM:COMMAND_DIM + GETUP_DIM] != 0.0)
+
+
+def test_gate_obs_unchanged_when_only_the_command_changes(env_batch):
+    env = env_batch.env
+    s = jax.tree.map(lambda x: x[0], env_batch.state0)
+    other = s.replace(cmd_frame=s.cmd_frame + 37)
+    key = jax.random.PRNGKey(3)
+    a, _, _ = env._observe(s, key)
+    b, _, _ = env._observe(other, key)
+    assert not np.allclose(a[:COMMAND_DIM], b[:COMMAND_DIM])
+    np.testing.assert_array_equal(a[COMMAND_DIM:], b[COMMAND_DIM:])
+
+
+def test_reset_perturbations_inside_ranges(env_batch, libraries):
+    env = env_batch.env
+    rr = ResetConfig()
+    keys = jax.random.split(jax.random.PRNGKey(11), 64)
+    states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, env_batch.sampler)
+    cmd, get = libraries
+    is_rec = np.asarray(states.regime) == RECOVERY
+    assert 0 < is_rec.sum() < 64
+    for i in range(64):
+        s = jax.tree.map(lambda x: x[i], states)
+        lib, clip, fr = (get, s.get_clip, s.get_frame) if is_rec[i] else (cmd, s.cmd_clip, s.cmd_frame)
+        f = lib.frame(clip, fr)
+        qpos, qvel = np.asarray(s.data.qpos), np.asarray(s.data.qvel)
+        root = np.asarray(f.body_pos_w[lib.root_id])
+        assert np.all(np.abs(qpos[:2] - root[:2]) <= rr.pos_xy + 1e-5)
+        assert qpos[2] >= root[2] - rr.pos_z - 1e-5  # may only be lifted out of the floor
+        dq = M.quat_mul(jnp.asarray(qpos[3:7]), M.quat_conj(f.body_quat_w[lib.root_id]))
+        assert float(M.quat_error_angle(jnp.asarray(qpos[3:7]), f.body_quat_w[lib.root_id])) <= (
+            np.sqrt(2 * rr.roll_pitch**2 + rr.yaw**2) + 1e-4), dq
+        assert np.all(np.abs(qpos[7:] - np.asarray(f.joint_pos)) <= rr.joint_noise + 1e-5)
+        dv = qvel[:3] - np.asarray(f.body_lin_vel_w[lib.root_id])
+        assert np.all(np.abs(dv) <= np.array([rr.lin_vel_xy, rr.lin_vel_xy, rr.lin_vel_z]) + 1e-5)
+        # a reset never starts inside the floor
+        assert float(jnp.min(env._geom_lowest_z(s.data))) >= rr.floor_margin - 1e-4
+
+
+def test_random_steps_stay_finite_and_do_not_recompile(env_batch):
+    s = env_batch.state0
+    key = jax.random.PRNGKey(5)
+    seen = set()
+    for i in range(200):
+        key, k = jax.random.split(key)
+        s = env_batch.step(s, jax.random.normal(k, (BATCH, 29)), env_batch.sampler)
+        seen.update(np.asarray(s.info["regime"]).tolist())
+        assert np.all(np.isfinite(np.asarray(s.obs))) and np.all(np.isfinite(np.asarray(s.critic_obs)))
+        assert np.all(np.isfinite(np.asarray(s.reward)))
+    assert env_batch.step._cache_size() == 1  # the second and later calls reuse one compile
+    assert seen & {TRACKING, RECOVERY}
