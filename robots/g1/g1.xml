@@ -104,7 +104,7 @@
                   <body name="left_elbow_link" pos="0.015783 0 -0.080518">
                     <inertial pos="0.064956 0.004454 -0.010062" quat="0.541765 0.636132 0.388821 0.388129" mass="0.6" diaginertia="0.000443035 0.000421612 0.000259353" />
                     <joint name="left_elbow_joint" axis="0 1 0" range="-1.0472 2.0944" armature="0.003609725" />
-                    <geom name="left_forearm_collision" type="capsule" size="0.035" fromto="-0.01 0 -0.01 0.08 0 -0.01" />
+                    <geom name="left_forearm_collision" type="capsule" size="0.035" fromto="-0.01 0 -0.01 0.13 0 -0.01" />
                     <body name="left_wrist_roll_link" pos="0.1 0.00188791 -0.01">
                       <inertial pos="0.0171394 0.000537591 4.8864e-07" quat="0.575338 0.411667 -0.574906 0.411094" mass="0.085445" diaginertia="5.48211e-05 4.96646e-05 3.57798e-05" />
                       <joint name="left_wrist_roll_joint" axis="1 0 0" range="-1.97222 1.97222" armature="0.003609725" />
@@ -136,7 +136,7 @@
                   <body name="right_elbow_link" pos="0.015783 0 -0.080518">
                     <inertial pos="0.064956 -0.004454 -0.010062" quat="0.388129 0.388821 0.636132 0.541765" mass="0.6" diaginertia="0.000443035 0.000421612 0.000259353" />
                     <joint name="right_elbow_joint" axis="0 1 0" range="-1.0472 2.0944" armature="0.003609725" />
-                    <geom name="right_forearm_collision" type="capsule" size="0.035" fromto="-0.01 0 -0.01 0.08 0 -0.01" />
+                    <geom name="right_forearm_collision" type="capsule" size="0.035" fromto="-0.01 0 -0.01 0.13 0 -0.01" />
                     <body name="right_wrist_roll_link" pos="0.1 -0.00188791 -0.01">
                       <inertial pos="0.0171394 -0.000537591 4.8864e-07" quat="0.411667 0.575338 -0.411094 0.574906" mass="0.085445" diaginertia="5.48211e-05 4.96646e-05 3.57798e-05" />
                       <joint name="right_wrist_roll_joint" axis="1 0 0" range="-1.97222 1.97222" armature="0.003609725" />

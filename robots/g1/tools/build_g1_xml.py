@@ -77,7 +77,7 @@ for s, sg in (("left", 1), ("right", -1)):
     COLLISION[f"{s}_shoulder_yaw_link"] = [
         (f"{s}_upper_arm_collision", dict(type="capsule", size="0.035", fromto="0 0 -0.08 0 0 0.05"))]
     COLLISION[f"{s}_elbow_link"] = [
-        (f"{s}_forearm_collision", dict(type="capsule", size="0.035", fromto="-0.01 0 -0.01 0.08 0 -0.01"))]
+        (f"{s}_forearm_collision", dict(type="capsule", size="0.035", fromto="-0.01 0 -0.01 0.13 0 -0.01"))]
     COLLISION[f"{s}_wrist_yaw_link"] = [
         (f"{s}_hand_collision", dict(type="capsule", size="0.035", fromto=f"0.02 0 0 0.12 {sg * 0.015:.3f} 0"))]
 
