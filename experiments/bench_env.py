@@ -1,0 +1,105 @@
+"""Benchmark: environment policy-steps/s next to the raw physics rate on the same model and batch.
+
+    python -m experiments.bench_env [--num-envs 1024 4096 8192] [--steps 50] [--motions ...]
+
+Raw physics = `mjx.step` x 4 substeps (one policy step) of the nominal model, vmapped over the
+batch, started from the env's own reset states (half of them recovery resets, mostly lying).
+Env = `G1Env.step` (action -> substeps -> references -> kernels -> regimes -> observations ->
+auto-reset), vmapped. Both run as one `lax.scan` of `--steps` policy steps inside jit, so the
+ratio is the environment overhead on top of the physics. Prints one table; `--out` writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from stablemimic_jax.env import G1Env
+from stablemimic_jax.train import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS, load_libraries, make_config
+
+
+def _time(fn, *args):
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t
+
+
+def bench(env, num_envs: int, steps: int) -> dict:
+    sampler = env.init_sampler()
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
+    states, t_reset = _time(reset, jax.random.split(jax.random.PRNGKey(0), num_envs), sampler)
+
+    model = env.mjx_model
+
+    def physics_step(data, _):
+        def sub(d, _):
+            return mjx.step(model, d), None
+        data, _ = jax.lax.scan(sub, data, None, length=env.n_substeps)
+        return data, None
+
+    @jax.jit
+    def physics(data):
+        return jax.lax.scan(jax.vmap(lambda d, x: physics_step(d, x), in_axes=(0, None)), data, None,
+                            length=steps)[0]
+
+    vstep = jax.vmap(env.step, in_axes=(0, 0, None))
+
+    @jax.jit
+    def rollout(states, key):
+        def body(s, k):
+            a = 0.3 * jax.random.normal(k, (num_envs, 29))
+            return vstep(s, a, sampler), None
+        return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
+
+    _, t_phys_compile = _time(physics, states.data)
+    _, t_phys = _time(physics, states.data)
+    _, t_env_compile = _time(rollout, states, jax.random.PRNGKey(1))
+    _, t_env = _time(rollout, states, jax.random.PRNGKey(2))
+    phys_rate = num_envs * steps / t_phys
+    env_rate = num_envs * steps / t_env
+    return dict(num_envs=num_envs, physics_sps=phys_rate, env_sps=env_rate, ratio=env_rate / phys_rate,
+                compile_reset_s=t_reset, compile_physics_s=t_phys_compile - t_phys,
+                compile_env_s=t_env_compile - t_env)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
+    p.add_argument("--steps", type=int, default=50, help="policy steps per timed scan")
+    p.add_argument("--impl", default="jax", choices=["jax", "warp"], help="MJX backend")
+    p.add_argument("--out", default=None, help="also write the table (Markdown) here")
+    p.add_argument("--motions", nargs="+", default=list(DEFAULT_MOTIONS), help="command clips")
+    p.add_argument("--getup-motions", nargs="+", default=list(DEFAULT_GETUP_MOTIONS), help="get-up clips")
+    args = p.parse_args(argv)
+    cfg = make_config("moe", motions=tuple(args.motions), getup_motions=tuple(args.getup_motions))
+    env = G1Env(*load_libraries(cfg), cfg.env, impl=args.impl)
+    dev = jax.devices()[0]
+    head = (f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, mujoco {mujoco.__version__}, "
+            f"MJX impl={args.impl}, python {platform.python_version()}, {args.steps} policy steps "
+            f"(x{env.n_substeps} substeps) per scan, solver iterations {env.mj_model.opt.iterations}/"
+            f"{env.mj_model.opt.ls_iterations}")
+    rows = ["| envs | raw physics policy-steps/s | env policy-steps/s | env / physics | compile reset s "
+            "| compile physics s | compile env s |", "|---|---|---|---|---|---|---|"]
+    print(head, flush=True)
+    for n in args.num_envs:
+        r = bench(env, n, args.steps)
+        rows.append(f"| {n} | {r['physics_sps']:,.0f} | {r['env_sps']:,.0f} | {r['ratio']:.2f} | "
+                    f"{r['compile_reset_s']:.1f} | {r['compile_physics_s']:.1f} | {r['compile_env_s']:.1f} |")
+        print(rows[-1], flush=True)
+    table = head + "\n\n" + "\n".join(rows) + "\n"
+    print("\n" + table)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""Export the deployable actor to ONNX (+ policy.json next to it).
+
+    python -m experiments.export RUN_DIR_OR_CHECKPOINT --out policy.onnx
+    python -m experiments.export --random moe --out /tmp/policy.onnx   # random-init actor (tests)
+
+A run dir / checkpoint is read with ``stablemimic_jax.train.load_checkpoint_params(path)`` ->
+``(kind, params, normalizer_params[, gate_tau])``. Errors print ``error: <message>`` and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.export",
+                                     description="Write the deployable actor as ONNX plus policy.json.")
+    parser.add_argument("checkpoint", nargs="?", type=Path, help="training run dir or checkpoint")
+    parser.add_argument("--random", choices=("moe", "mlp"), help="export a randomly initialized actor")
+    parser.add_argument("--seed", type=int, default=0, help="init seed for --random")
+    parser.add_argument("--gate-tau", type=float, default=None,
+                        help="gate temperature (default: from the checkpoint, else 1.0)")
+    parser.add_argument("--out", type=Path, default=Path("policy.onnx"), help="output .onnx (default policy.onnx)")
+    args = parser.parse_args(argv)
+    if (args.checkpoint is None) == (args.random is None):
+        parser.error("give either RUN_DIR_OR_CHECKPOINT or --random moe|mlp")
+
+    from stablemimic_jax import export
+
+    try:
+        if args.random:
+            kind, tau = args.random, args.gate_tau or 1.0
+            params, norm = export.random_policy(kind, args.seed, tau)
+        else:
+            if not args.checkpoint.exists():
+                raise FileNotFoundError(f"{args.checkpoint}: not found")
+            try:
+                from stablemimic_jax.train import load_checkpoint_params
+            except ImportError as e:
+                raise RuntimeError(f"cannot load {args.checkpoint}: stablemimic_jax.train.load_checkpoint_params "
+                                   f"is not available ({e})") from None
+            out = load_checkpoint_params(args.checkpoint)
+            kind, params, norm = out[:3]
+            tau = args.gate_tau or (float(out[3]) if len(out) > 3 else 1.0)
+        onnx_path, meta = export.export(params, norm, args.out, gate_tau=tau, kind=kind)
+    except (OSError, RuntimeError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.2f} MB, {kind} actor) and {meta}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,755 @@
+"""Matched evaluation in plain MuJoCo (CPU): closed-loop runner, tracking and recovery protocols.
+
+Closed loop (``Runner``), matched to training (``env.G1Env`` with ``EnvConfig().eval()``):
+
+* the same ``robots/g1/scene.xml`` model; physics dt 0.005 s, 4 substeps per 50 Hz control step;
+* deterministic actions (the policy mean); joint targets ``default + ACTION_SCALE * a`` (no clip);
+* after the 4 ``mj_step`` calls, ``mj_kinematics``, ``mj_comPos``, ``mj_comVel`` (as
+  ``env.positions_and_velocities``) and the observation frame from the env's own pure functions
+  (``env.robot_view``, ``env.command_features``, ``env.proprio_features``), jitted once;
+* frame ``[command 64 | get-up 64 zeros | proprio 93]``, 4-frame history oldest first, at start
+  filled with the first frame repeated (as ``G1Env.reset``);
+* the robot starts exactly at the command's start frame (root pose and velocity, joint angles and
+  velocities of the reference; lifted so its lowest collision point is >= 2 mm above the floor,
+  as the env's reset), no noise, randomization, action delay or early termination;
+* the live command advances one frame per control step (held at the clip's last frame).
+
+Frame convention: frame ``k`` is the state after ``k`` control steps (``k = 0`` the initial
+state); it is compared with command frame ``start + k``, the frame the observation of that state
+shows (the env's successor-state convention).
+
+Tracking protocol (``tracking_clip``): every clip of the dance subset from its first to its last
+frame; the first ``INIT_SECONDS`` = 1.0 s (50 frames, the common initialization interval) are
+excluded from all metrics. Metrics (``mpbpe``, ``mjae``, ``mjave``, ``accel_error``) are pure
+numpy functions on trajectories:
+
+* MPBPE (mm): positions of the key bodies relative to each side's own pelvis, rotated into that
+  pelvis's yaw (heading) frame, mean Euclidean error over the 13 non-pelvis key bodies (the
+  pelvis is the origin of both frames, its error is zero by construction and is not averaged in);
+  insensitive to a global translation/yaw of the robot trajectory (drift does not count);
+* MJAE (1e-3 rad): mean |q - q_ref| over the 29 joints;
+* MJAVE (1e-3 rad/s): mean |qd - qd_ref| over the 29 joints (reference: the motion's joint_vel);
+* acceleration error (mm/frame^2): mean over the same 13 bodies of
+  ``|| d2(p_rel_robot) - d2(p_rel_ref) ||`` with ``d2(p)[k] = p[k+1] - 2 p[k] + p[k-1]``.
+
+Recovery protocol (``recovery_trial``, disturbances from ``make_disturbances``, stored in
+``experiments/disturbances.json``): 100 trials, 25 per direction (+x, -x, +y, -y in the torso's
+heading frame at the push onset, i.e. +x pushes the robot forward), a 0.2 s horizontal force
+(``xfrc_applied`` on ``torso_link``, world-fixed direction during the push) with magnitude
+stratified over [525, 575] N (25 strata of 2 N per direction, one uniform draw in each), dance
+clip (balanced over the 8 dance clips) and a random start frame in [0, 5000) (clamped so the
+rollout fits the clip); the push starts ``PUSH_ONSET_S`` = 2.0 s after the start frame; the
+rollout then runs ``HORIZON_S`` = 20 s more (22 s total), never resetting policy or command.
+
+* Fall: first frame (k >= 1) with pelvis height < 0.50 m or pelvis tilt (angle of the pelvis z
+  axis to the vertical) > 60 deg. ``fell_before_push`` flags a fall before the push onset.
+* Success (recovered): a window of ``RECOVER_WINDOW_S`` = 1.0 s (50 consecutive frames), entirely
+  after the fall frame and ending within the horizon, in which every frame has pelvis height
+  >= 0.8 x the command's pelvis height and MPBPE against the live command frame < 100 mm. The
+  recovery frame is the window's first frame. A trial in which the robot never falls succeeds if
+  such a window occurs after the push has ended (``fell`` = False records it). All trials stay in
+  the denominator of the success rate.
+* Over the 3.0 s from the first fallen frame: limb speed P95 (world speed of the hands
+  (wrist_yaw links) and feet (ankle_roll links), all frames x 4 limbs), limb path length (mean
+  over the 4 limbs), joint speed P95, PD-target rate P95 (|d/dt (q_default + scale a)|, rad/s),
+  executed actuator torque P95 (``data.actuator_force`` per physics substep, after the force
+  limits), positive mechanical energy ``sum max(tau * qdot, 0) * 0.005`` (J, per substep, all
+  joints); pelvis horizontal displacement from the fall frame to the recovery frame (or the end).
+* ``command="held"``: the command frame freezes at the push onset instead of advancing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from stablemimic_jax import env as E
+from stablemimic_jax import g1
+from stablemimic_jax import networks as N
+from stablemimic_jax.export import actor_params_of, kind_of, normalizer_mean_std
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_MOTIONS = REPO / "motions" / "dance_default.csv"
+DISTURBANCES_FILE = REPO / "experiments" / "disturbances.json"
+
+DT = g1.CONTROL_DT
+INIT_SECONDS = 1.0
+PUSH_ONSET_S = 2.0
+PUSH_DURATION_S = 0.2
+HORIZON_S = 20.0
+FALL_HEIGHT = 0.50
+FALL_TILT_DEG = 60.0
+RECOVER_HEIGHT_FRACTION = 0.8
+RECOVER_MPBPE_MM = 100.0
+RECOVER_WINDOW_S = 1.0
+POST_FALL_S = 3.0
+FLOOR_MARGIN = 0.002  # as config.ResetConfig.floor_margin
+
+DISTURBANCE_SEED = 20240601
+DIRECTIONS: dict[str, tuple[float, float]] = {"+x": (1.0, 0.0), "-x": (-1.0, 0.0),
+                                              "+y": (0.0, 1.0), "-y": (0.0, -1.0)}
+PER_DIRECTION = 25
+FORCE_RANGE = (525.0, 575.0)
+MAX_START_FRAME = 5000  # 100 s: every LAFAN1 dance clip (>= 131 s) fits start + 22 s
+
+ROOT = g1.KEY_BODIES.index(g1.ROOT_BODY)
+ANCHOR = g1.KEY_BODIES.index(g1.ANCHOR_BODY)
+LIMBS = tuple(g1.KEY_BODIES.index(n) for n in
+              ("left_wrist_yaw_link", "right_wrist_yaw_link", "left_ankle_roll_link", "right_ankle_roll_link"))
+
+
+# ====================================================================== references
+@dataclasses.dataclass
+class Reference:
+    """One command clip reduced to what the evaluation needs (key bodies only, float32)."""
+
+    name: str
+    joint_pos: np.ndarray     # (T, 29)
+    joint_vel: np.ndarray     # (T, 29)
+    key_pos: np.ndarray       # (T, 14, 3) world
+    key_quat: np.ndarray      # (T, 14, 4) world, w x y z
+    root_lin_vel: np.ndarray  # (T, 3) world
+    root_ang_vel: np.ndarray  # (T, 3) world
+
+    @property
+    def length(self) -> int:
+        return len(self.joint_pos)
+
+    @classmethod
+    def from_motion(cls, m: Mapping[str, Any]) -> Reference:
+        if abs(float(np.asarray(m["fps"]).reshape(-1)[0]) - 1.0 / DT) > 1e-6:
+            raise ValueError(f"motion {m.get('clip_name')}: evaluation needs 50 fps motions")
+        names = [str(b) for b in m["body_names"]]
+        kb = [names.index(b) for b in g1.KEY_BODIES]
+        root = names.index(g1.ROOT_BODY)
+        f = lambda a: np.ascontiguousarray(a, np.float32)
+        return cls(str(m["clip_name"]), f(m["joint_pos"]), f(m["joint_vel"]), f(m["body_pos_w"][:, kb]),
+                   f(m["body_quat_w"][:, kb]), f(m["body_lin_vel_w"][:, root]), f(m["body_ang_vel_w"][:, root]))
+
+
+def resolve_motion_paths(motions: Sequence[str] | str | None) -> list[str]:
+    """``None`` -> the embedded default dance; ``"dance"``/``"getup"`` -> that LAFAN1 subset of
+    ``../shared/data/lafan1_g1`` (or ``$STABLEMIMIC_LAFAN_DIR``); anything else is passed to
+    ``motion.load_motions``."""
+    from stablemimic_jax import motion
+
+    if motions is None:
+        motions = [str(DEFAULT_MOTIONS)]
+    if isinstance(motions, str):
+        motions = [motions]
+    out: list[str] = []
+    for item in motions:
+        if item in motion.SUBSETS:
+            d = Path(os.environ.get("STABLEMIMIC_LAFAN_DIR", REPO.parent / "shared" / "data" / "lafan1_g1"))
+            out += [str(d / f"{n}.csv") for n in motion.SUBSETS[item]]
+        else:
+            out.append(str(item))
+    return out
+
+
+def load_references(motions: Sequence[str] | str | None = None) -> list[Reference]:
+    from stablemimic_jax import motion
+
+    return [Reference.from_motion(m) for m in motion.load_motions(resolve_motion_paths(motions))]
+
+
+def save_references(path: str | os.PathLike, refs: Sequence[Reference]) -> None:
+    arrays: dict[str, Any] = {"names": np.array([r.name for r in refs])}
+    for i, r in enumerate(refs):
+        for f in dataclasses.fields(Reference):
+            if f.name != "name":
+                arrays[f"{i}/{f.name}"] = getattr(r, f.name)
+    np.savez(path, **arrays)
+
+
+def read_references(path: str | os.PathLike) -> list[Reference]:
+    with np.load(path) as z:
+        names = [str(n) for n in z["names"]]
+        return [Reference(n, *(z[f"{i}/{f.name}"] for f in dataclasses.fields(Reference)[1:]))
+                for i, n in enumerate(names)]
+
+
+# ====================================================================== policies
+class OnnxPolicy:
+    """onnxruntime session of an exported actor; ``__call__(obs (B, 884)) -> (mean, gate | None)``."""
+
+    def __init__(self, path: str | os.PathLike, threads: int = 1):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        self.outputs = [o.name for o in self.session.get_outputs()]
+        self.kind = "moe" if "gate_weights" in self.outputs else "mlp"
+        self.name = f"onnx:{Path(path).name}"
+
+    def __call__(self, obs: np.ndarray):
+        res = dict(zip(self.outputs, self.session.run(None, {"obs": np.asarray(obs, np.float32)})))
+        return res["action_mean"], res.get("gate_weights")
+
+
+class JaxPolicy:
+    """The flax actor with its observation normalizer, jitted; same call as ``OnnxPolicy``."""
+
+    def __init__(self, kind: str, params: Mapping[str, Any], normalizer: Any = None, gate_tau: float = 1.0,
+                 name: str = "jax"):
+        ap = actor_params_of(params)
+        self.kind = kind or kind_of(ap)
+        nets = N.make_networks(self.kind, gate_tau=gate_tau)
+        mean, std = normalizer_mean_std(normalizer)
+        mean, std = jnp.asarray(mean), jnp.asarray(std)
+        actor = {"actor": ap}
+
+        @jax.jit
+        def apply(obs):
+            m, _, aux = nets.actor_apply(actor, (obs - mean) / std)
+            return m, aux.get("gate_weights", jnp.zeros(obs.shape[:-1] + (0,)))
+
+        self._apply = apply
+        self.name = name
+
+    def __call__(self, obs: np.ndarray):
+        m, g = self._apply(jnp.asarray(obs, jnp.float32))
+        return np.asarray(m), (np.asarray(g) if self.kind == "moe" else None)
+
+
+class ZeroPolicy:
+    """Always action 0: PD holding the default pose (a reference baseline, used by tests)."""
+
+    kind = "zero"
+    name = "zero"
+
+    def __call__(self, obs: np.ndarray):
+        return np.zeros((len(obs), N.ACTION), np.float32), None
+
+
+def load_policy(path: str | os.PathLike):
+    """A policy from an ``.onnx`` file, a training run dir / checkpoint, or a test spec.
+
+    * ``*.onnx`` -> :class:`OnnxPolicy`;
+    * a run dir or checkpoint -> ``stablemimic_jax.train.load_checkpoint_params(path)``, which
+      must return ``(kind, params, normalizer_params)`` (optionally a 4th item, the gate tau)
+      -> :class:`JaxPolicy`;
+    * ``zero`` -> :class:`ZeroPolicy`; ``random-moe`` / ``random-mlp`` (``random-moe:SEED``) ->
+      a randomly initialized actor with an identity normalizer.
+    """
+    spec = str(path)
+    if spec == "zero":
+        return ZeroPolicy()
+    if spec.startswith("random-"):
+        kind, _, seed = spec[len("random-"):].partition(":")
+        from stablemimic_jax.export import random_policy
+
+        params, norm = random_policy(kind, int(seed or 0))
+        return JaxPolicy(kind, params, norm, name=spec)
+    p = Path(spec)
+    if p.suffix.lower() == ".onnx":
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: ONNX policy not found")
+        return OnnxPolicy(p)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such policy (expected an .onnx file, a run dir or a checkpoint)")
+    try:
+        from stablemimic_jax import train
+    except ImportError as e:
+        raise RuntimeError(f"{p}: loading a checkpoint needs stablemimic_jax.train ({e}); "
+                           "export it to ONNX first or pass an .onnx file") from None
+    loader = getattr(train, "load_checkpoint_params", None)
+    if loader is None:
+        raise RuntimeError(f"{p}: stablemimic_jax.train has no load_checkpoint_params(path); "
+                           "pass an exported .onnx policy instead")
+    out = loader(p)
+    kind, params, norm = out[:3]
+    tau = float(out[3]) if len(out) > 3 else 1.0
+    return JaxPolicy(kind, params, norm, gate_tau=tau, name=f"checkpoint:{p.name}")
+
+
+# ====================================================================== metrics (pure numpy)
+def _yaw(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def pelvis_relative(pos: np.ndarray, root_quat: np.ndarray, root: int = ROOT) -> np.ndarray:
+    """(T, B, 3) body positions relative to body ``root``, rotated into its yaw frame."""
+    pos = np.asarray(pos, np.float64)
+    d = pos - pos[:, root:root + 1]
+    yaw = _yaw(np.asarray(root_quat, np.float64))[:, None]
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1)
+
+
+def _non_root(b: int, root: int) -> np.ndarray:
+    return np.array([i for i in range(b) if i != root])
+
+
+def mpbpe(robot_pos, robot_root_quat, ref_pos, ref_root_quat, root: int = ROOT) -> np.ndarray:
+    """Per-frame mean per-body position error (mm), pelvis-relative in each pelvis's yaw frame."""
+    r = pelvis_relative(robot_pos, robot_root_quat, root)
+    f = pelvis_relative(ref_pos, ref_root_quat, root)
+    idx = _non_root(r.shape[1], root)
+    return 1000.0 * np.linalg.norm(r[:, idx] - f[:, idx], axis=-1).mean(-1)
+
+
+def accel_error(robot_pos, robot_root_quat, ref_pos, ref_root_quat, root: int = ROOT) -> np.ndarray:
+    """Per-frame acceleration error (mm/frame^2) of the pelvis-relative bodies; NaN at both ends."""
+    r = pelvis_relative(robot_pos, robot_root_quat, root)
+    f = pelvis_relative(ref_pos, ref_root_quat, root)
+    idx = _non_root(r.shape[1], root)
+    d2 = lambda p: p[2:] - 2 * p[1:-1] + p[:-2]
+    out = np.full(len(r), np.nan)
+    if len(r) >= 3:
+        out[1:-1] = 1000.0 * np.linalg.norm(d2(r[:, idx]) - d2(f[:, idx]), axis=-1).mean(-1)
+    return out
+
+
+def mjae(q, q_ref) -> np.ndarray:
+    """Per-frame mean absolute joint angle error (1e-3 rad)."""
+    return 1000.0 * np.abs(np.asarray(q, np.float64) - np.asarray(q_ref, np.float64)).mean(-1)
+
+
+def mjave(qd, qd_ref) -> np.ndarray:
+    """Per-frame mean absolute joint velocity error (1e-3 rad/s)."""
+    return 1000.0 * np.abs(np.asarray(qd, np.float64) - np.asarray(qd_ref, np.float64)).mean(-1)
+
+
+def pelvis_tilt_deg(root_quat) -> np.ndarray:
+    q = np.asarray(root_quat, np.float64)
+    zz = 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
+    return np.degrees(np.arccos(np.clip(zz, -1.0, 1.0)))
+
+
+def fallen(root_pos, root_quat) -> np.ndarray:
+    """Per-frame fall criterion: pelvis height < 0.50 m or pelvis tilt > 60 deg."""
+    return (np.asarray(root_pos)[..., 2] < FALL_HEIGHT) | (pelvis_tilt_deg(root_quat) > FALL_TILT_DEG)
+
+
+def first_run(mask: np.ndarray, length: int, start: int = 0) -> int | None:
+    """First index i >= start with mask[i:i+length] all True (None if there is none)."""
+    run = 0
+    for i in range(start, len(mask)):
+        run = run + 1 if mask[i] else 0
+        if run >= length:
+            return i - length + 1
+    return None
+
+
+def tracking_metrics(traj: Mapping[str, np.ndarray], ref: Reference, cmd_frames: np.ndarray,
+                     init_frames: int = int(round(INIT_SECONDS / DT))) -> dict[str, np.ndarray]:
+    """Per-frame metrics of a rollout against the command frames it was shown (NaN in the init
+    interval)."""
+    rp, rq = ref.key_pos[cmd_frames], ref.key_quat[cmd_frames, ROOT]
+    out = {
+        "mpbpe": mpbpe(traj["key_pos"], traj["root_quat"], rp, rq),
+        "mjae": mjae(traj["joint_pos"], ref.joint_pos[cmd_frames]),
+        "mjave": mjave(traj["joint_vel"], ref.joint_vel[cmd_frames]),
+        "accel": accel_error(traj["key_pos"], traj["root_quat"], rp, rq),
+    }
+    for v in out.values():
+        v[:init_frames] = np.nan
+    return out
+
+
+# ====================================================================== disturbances
+def make_disturbances(seed: int = DISTURBANCE_SEED, clips: Sequence[str] | None = None) -> dict:
+    """The 100-trial recovery disturbance set (deterministic in ``seed``); see the module doc.
+
+    Trial ``i`` has direction ``DIRECTIONS[i % 4]``; per direction the 25 magnitude strata
+    [525 + 2 j, 527 + 2 j) N are visited in a random order with one uniform draw inside each, so
+    every prefix of the list is roughly balanced in direction and magnitude (``--trials N``).
+    """
+    from stablemimic_jax import motion
+
+    clips = tuple(clips or motion.SUBSETS["dance"])
+    rng = np.random.default_rng(seed)
+    dirs = list(DIRECTIONS)
+    n = PER_DIRECTION * len(dirs)
+    lo, hi = FORCE_RANGE
+    width = (hi - lo) / PER_DIRECTION
+    strata = {d: rng.permutation(PER_DIRECTION) for d in dirs}
+    clip_of = rng.permutation(np.arange(n) % len(clips))
+    trials = []
+    for i in range(n):
+        d = dirs[i % len(dirs)]
+        j = int(strata[d][i // len(dirs)])
+        mag = lo + (j + rng.uniform()) * width
+        trials.append({
+            "id": i, "direction": d, "direction_heading_frame": list(DIRECTIONS[d]),
+            "magnitude_n": round(float(mag), 3), "stratum": j,
+            "clip": clips[int(clip_of[i])], "clip_index": int(clip_of[i]),
+            "start_frame": int(rng.integers(0, MAX_START_FRAME)),
+        })
+    return {
+        "version": 1,
+        "seed": seed,
+        "generator": "stablemimic_jax.evaluation.make_disturbances(seed)",
+        "body": g1.ANCHOR_BODY,
+        "duration_s": PUSH_DURATION_S,
+        "onset_s_after_start": PUSH_ONSET_S,
+        "horizon_s_after_onset": HORIZON_S,
+        "force_range_n": list(FORCE_RANGE),
+        "strata_per_direction": PER_DIRECTION,
+        "directions": "torso heading (yaw) frame at the push onset; +x forward, +y left",
+        "start_frame": f"uniform integer in [0, {MAX_START_FRAME}) at 50 fps; clamped to "
+                       "max(0, clip_length - 1 - rollout_steps) for shorter clips",
+        "clip": "by name; when the evaluated motions lack it, clip_index modulo the number of clips",
+        "trials": trials,
+    }
+
+
+def load_disturbances(path: str | os.PathLike = DISTURBANCES_FILE) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def write_disturbances(path: str | os.PathLike = DISTURBANCES_FILE, seed: int = DISTURBANCE_SEED) -> None:
+    """One trial per line (diff-friendly); ``load_disturbances`` reads it back to ``make_disturbances``."""
+    d = make_disturbances(seed)
+    head = json.dumps({k: v for k, v in d.items() if k != "trials"}, indent=1)[:-2]
+    rows = ",\n  ".join(json.dumps(t) for t in d["trials"])
+    Path(path).write_text(f'{head},\n "trials": [\n  {rows}\n ]\n}}\n')
+
+
+# ====================================================================== runner
+@dataclasses.dataclass
+class Push:
+    step: int             # first control step (0-based) with the force on
+    steps: int            # number of control steps
+    direction: tuple[float, float]  # in the torso heading frame at the onset
+    magnitude: float      # N
+
+
+class Runner:
+    """Plain-MuJoCo closed loop for one policy (see the module docstring)."""
+
+    def __init__(self, policy, references: Sequence[Reference] = (), model: mujoco.MjModel | None = None):
+        self.policy = policy
+        self.refs = list(references)
+        self.model = model or mujoco.MjModel.from_xml_path(str(g1.scene_xml()))
+        m = self.model
+        if abs(m.opt.timestep - g1.SIM_DT) > 1e-12:
+            raise ValueError(f"model timestep {m.opt.timestep}, expected {g1.SIM_DT}")
+        self.data = mujoco.MjData(m)
+        self.n_substeps = int(round(DT / m.opt.timestep))
+        self.key_body_ids = np.array([m.body(n).id for n in g1.KEY_BODIES])
+        self.root_body = m.body(g1.ROOT_BODY).id
+        self.torso_body = m.body(g1.ANCHOR_BODY).id
+        floor = m.geom("floor").id
+        self.robot_geoms = np.array([g for g in range(m.ngeom) if g != floor])
+        self.geom_half = np.where(m.geom_type[self.robot_geoms] == int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+                                  m.geom_size[self.robot_geoms, 1], 0.0)
+        self.geom_r = m.geom_size[self.robot_geoms, 0]
+        self.joint_lo, self.joint_hi = m.jnt_range[1:, 0], m.jnt_range[1:, 1]
+        self.default = g1.DEFAULT_JOINT_POS.astype(np.float64)
+        self.scale = g1.ACTION_SCALE.astype(np.float64)
+        self._frame_fn = make_frame_fn(self.key_body_ids, self.root_body)
+
+    # ------------------------------------------------------------------ state
+    def set_state(self, ref: Reference, frame: int) -> None:
+        """Robot at reference frame ``frame`` (as ``G1Env.reset`` without perturbation)."""
+        d = self.data
+        mujoco.mj_resetData(self.model, d)
+        q = ref.key_quat[frame, ROOT].astype(np.float64)
+        q /= np.linalg.norm(q)
+        d.qpos[:3] = ref.key_pos[frame, ROOT]
+        d.qpos[3:7] = q
+        d.qpos[7:] = np.clip(ref.joint_pos[frame], self.joint_lo, self.joint_hi)
+        d.qvel[:3] = ref.root_lin_vel[frame]
+        ang = np.zeros(3)
+        mujoco.mju_rotVecQuat(ang, ref.root_ang_vel[frame].astype(np.float64), _conj(q))
+        d.qvel[3:6] = ang
+        d.qvel[6:] = ref.joint_vel[frame]
+        mujoco.mj_kinematics(self.model, d)
+        gx = d.geom_xpos[self.robot_geoms]
+        zz = d.geom_xmat[self.robot_geoms, 8]
+        low = np.min(gx[:, 2] - self.geom_r - self.geom_half * np.abs(zz))
+        d.qpos[2] += max(0.0, FLOOR_MARGIN - low)
+        self.update_kinematics()
+        d.ctrl[:] = d.qpos[7:]
+
+    def update_kinematics(self) -> None:
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_comVel(self.model, self.data)
+
+    def frame(self, ref: Reference, cmd_frame: int, last_action: np.ndarray):
+        """(221 observation frame, key-body world linear velocities (14, 3)) of the current state."""
+        d = self.data
+        f32 = lambda a: np.asarray(a, np.float32)
+        fr, lin = self._frame_fn(f32(d.qpos), f32(d.qvel), f32(d.xpos), f32(d.xquat), f32(d.cvel),
+                                 f32(d.subtree_com), ref.joint_pos[cmd_frame], ref.joint_vel[cmd_frame],
+                                 ref.key_quat[cmd_frame], f32(last_action))
+        return np.asarray(fr), np.asarray(lin)
+
+    # ------------------------------------------------------------------ rollout
+    def rollout(self, ref: Reference, start: int, steps: int, push: Push | None = None,
+                hold_from: int | None = None) -> dict[str, np.ndarray]:
+        """Closed loop from ``ref`` frame ``start`` for ``steps`` control steps.
+
+        Returns per-frame arrays (``steps + 1`` frames, frame 0 the initial state): ``key_pos``
+        (14, 3), ``key_lin_vel`` (14, 3), ``root_pos``, ``root_quat``, ``joint_pos``,
+        ``joint_vel``, ``cmd_frame``; per step (``steps``, entry ``k`` produced frame ``k+1``):
+        ``action``, ``target``, ``gate``; per physics substep: ``tau``, ``qdot`` (before the
+        substep). ``hold_from``: from that frame on the command is frozen.
+        """
+        m, d = self.model, self.data
+        T = ref.length
+        self.set_state(ref, start)
+        last = np.zeros(N.ACTION, np.float32)
+        fr, lin = self.frame(ref, start, last)
+        hist = np.tile(fr, (N.HISTORY, 1))
+        nsub = self.n_substeps
+        rec = {
+            "key_pos": np.zeros((steps + 1, 14, 3), np.float32), "key_lin_vel": np.zeros((steps + 1, 14, 3), np.float32),
+            "root_pos": np.zeros((steps + 1, 3)), "root_quat": np.zeros((steps + 1, 4)),
+            "joint_pos": np.zeros((steps + 1, 29), np.float32), "joint_vel": np.zeros((steps + 1, 29), np.float32),
+            "cmd_frame": np.zeros(steps + 1, np.int64),
+            "action": np.zeros((steps, 29), np.float32), "target": np.zeros((steps, 29), np.float32),
+            "gate": np.full((steps, 2), np.nan, np.float32),
+            "tau": np.zeros((steps * nsub, 29), np.float32), "qdot": np.zeros((steps * nsub, 29), np.float32),
+        }
+
+        def record(k, cmd, lin):
+            rec["key_pos"][k] = d.xpos[self.key_body_ids]
+            rec["key_lin_vel"][k] = lin
+            rec["root_pos"][k] = d.qpos[:3]
+            rec["root_quat"][k] = d.qpos[3:7]
+            rec["joint_pos"][k] = d.qpos[7:]
+            rec["joint_vel"][k] = d.qvel[6:]
+            rec["cmd_frame"][k] = cmd
+
+        record(0, start, lin)
+        force = np.zeros(3)
+        for k in range(steps):
+            mean, gate = self.policy(hist.reshape(1, -1))
+            a = np.asarray(mean, np.float32).reshape(-1)
+            target = self.default + self.scale * a
+            d.ctrl[:] = target
+            if push is not None and k == push.step:
+                yaw = _yaw(d.xquat[self.torso_body])
+                c, s = np.cos(yaw), np.sin(yaw)
+                dx, dy = push.direction
+                force = push.magnitude * np.array([c * dx - s * dy, s * dx + c * dy, 0.0])
+            on = push is not None and push.step <= k < push.step + push.steps
+            d.xfrc_applied[self.torso_body, :3] = force if on else 0.0
+            for s_ in range(nsub):
+                rec["qdot"][k * nsub + s_] = d.qvel[6:]
+                mujoco.mj_step(m, d)
+                rec["tau"][k * nsub + s_] = d.actuator_force
+            d.xfrc_applied[self.torso_body, :3] = 0.0
+            self.update_kinematics()
+            nxt = start + k + 1
+            if hold_from is not None:
+                nxt = start + min(k + 1, hold_from)
+            cmd = min(nxt, T - 1)
+            fr, lin = self.frame(ref, cmd, a)
+            hist = np.concatenate([hist[1:], fr[None]])
+            rec["action"][k] = a
+            rec["target"][k] = target
+            if gate is not None:
+                rec["gate"][k] = np.asarray(gate).reshape(-1)
+            record(k + 1, cmd, lin)
+        return rec
+
+    # ------------------------------------------------------------------ protocols
+    def ref_by_name(self, name: str, index: int = 0) -> Reference:
+        for r in self.refs:
+            if r.name == name:
+                return r
+        return self.refs[index % len(self.refs)]
+
+    def tracking_clip(self, i: int, max_seconds: float | None = None) -> dict:
+        ref = self.refs[i]
+        steps = ref.length - 1
+        if max_seconds is not None:
+            steps = min(steps, int(round(max_seconds / DT)))
+        t0 = time.perf_counter()
+        rec = self.rollout(ref, 0, steps)
+        wall = time.perf_counter() - t0
+        met = tracking_metrics(rec, ref, rec["cmd_frame"])
+        fall = fallen(rec["root_pos"], rec["root_quat"])
+        fall_idx = np.flatnonzero(fall[1:])
+        summary = {
+            "clip": ref.name, "frames": int(steps + 1),
+            "evaluated_frames": int(np.sum(np.isfinite(met["mpbpe"]))),
+            **{k: float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan") for k, v in met.items()},
+            "fell": bool(len(fall_idx)), "first_fall_s": float((fall_idx[0] + 1) * DT) if len(fall_idx) else None,
+            "gate_recovery_mean": float(np.nanmean(rec["gate"][:, 1])) if np.any(np.isfinite(rec["gate"])) else None,
+            "wall_s": wall,
+        }
+        traj = {"robot_key_pos": rec["key_pos"], "ref_key_pos": ref.key_pos[rec["cmd_frame"]],
+                "robot_root_quat": rec["root_quat"].astype(np.float32),
+                "ref_root_quat": ref.key_quat[rec["cmd_frame"], ROOT],
+                "joint_pos": rec["joint_pos"], "ref_joint_pos": ref.joint_pos[rec["cmd_frame"]],
+                "gate": rec["gate"], **{f"per_frame_{k}": v.astype(np.float32) for k, v in met.items()}}
+        return {"summary": summary, "trajectory": traj}
+
+    def recovery_trial(self, trial: Mapping[str, Any], command: str = "live",
+                       horizon_s: float = HORIZON_S, onset_s: float = PUSH_ONSET_S) -> dict:
+        ref = self.ref_by_name(trial["clip"], trial.get("clip_index", 0))
+        onset = int(round(onset_s / DT))
+        steps = onset + int(round(horizon_s / DT))
+        start = min(int(trial["start_frame"]), max(0, ref.length - 1 - steps))
+        push = Push(onset, int(round(PUSH_DURATION_S / DT)), tuple(trial["direction_heading_frame"]),
+                    float(trial["magnitude_n"]))
+        if command not in ("live", "held"):
+            raise ValueError(f"command must be 'live' or 'held', got {command!r}")
+        t0 = time.perf_counter()
+        rec = self.rollout(ref, start, steps, push, hold_from=onset if command == "held" else None)
+        wall = time.perf_counter() - t0
+        res = analyze_recovery(rec, ref, push)
+        res.update({"id": trial.get("id"), "direction": trial.get("direction"),
+                    "magnitude_n": float(trial["magnitude_n"]), "clip": ref.name, "start_frame": start,
+                    "command": command, "horizon_s": horizon_s, "wall_s": wall})
+        traj = {"robot_key_pos": rec["key_pos"], "ref_key_pos": ref.key_pos[rec["cmd_frame"]],
+                "root_pos": rec["root_pos"].astype(np.float32), "root_quat": rec["root_quat"].astype(np.float32),
+                "key_lin_vel": rec["key_lin_vel"], "joint_pos": rec["joint_pos"], "gate": rec["gate"],
+                "cmd_frame": rec["cmd_frame"]}
+        return {"summary": res, "trajectory": traj}
+
+
+def _conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def make_frame_fn(key_body_ids: np.ndarray, root_body: int) -> Callable:
+    """Jitted observation frame from MuJoCo state arrays, built with the env's functions."""
+    kb = np.asarray(key_body_ids)
+    default = jnp.asarray(g1.DEFAULT_JOINT_POS)
+
+    @jax.jit
+    def frame_fn(qpos, qvel, xpos, xquat, cvel, subtree_com, ref_jp, ref_jv, ref_quat, last_action):
+        view = E.robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, kb, root_body)
+        ref = {"joint_pos": ref_jp, "joint_vel": ref_jv, "quat": ref_quat}
+        cmd = E.command_features(ref, view, ANCHOR)
+        prop = E.proprio_features(view, last_action, default)
+        return jnp.concatenate([cmd, jnp.zeros(E.GETUP_DIM), prop]), view["lin_vel"]
+
+    return frame_fn
+
+
+# ====================================================================== recovery analysis
+def analyze_recovery(rec: Mapping[str, np.ndarray], ref: Reference, push: Push) -> dict:
+    """Fall / success / post-fall physical metrics of one recovery rollout (module docstring)."""
+    nf = len(rec["root_pos"])
+    fall = fallen(rec["root_pos"], rec["root_quat"])
+    fall[0] = False
+    cmd = rec["cmd_frame"]
+    err = mpbpe(rec["key_pos"], rec["root_quat"], ref.key_pos[cmd], ref.key_quat[cmd, ROOT])
+    ok = (rec["root_pos"][:, 2] >= RECOVER_HEIGHT_FRACTION * ref.key_pos[cmd, ROOT, 2]) & (err < RECOVER_MPBPE_MM)
+    win = int(round(RECOVER_WINDOW_S / DT))
+    idx = np.flatnonzero(fall)
+    fell = bool(len(idx))
+    fall_frame = int(idx[0]) if fell else None
+    after = fall_frame + 1 if fell else push.step + push.steps
+    rec_frame = first_run(ok, win, after)
+    out: dict[str, Any] = {
+        "fell": fell, "fell_before_push": bool(fell and fall_frame < push.step),
+        "fall_frame": fall_frame, "fall_time_after_push_s": (fall_frame - push.step) * DT if fell else None,
+        "success": rec_frame is not None, "recovery_frame": rec_frame,
+        "recovery_time_s": (rec_frame - fall_frame) * DT if (fell and rec_frame is not None) else None,
+        "min_pelvis_height": float(rec["root_pos"][push.step:, 2].min()),
+        "final_mpbpe": float(err[-1]),
+    }
+    keys = ("limb_speed_p95", "limb_path_length", "joint_speed_p95", "pd_target_rate_p95", "torque_p95",
+            "positive_energy_j", "pelvis_displacement_m", "gate_recovery_mean_post_fall")
+    if not fell:
+        out.update({k: None for k in keys})
+        return out
+    w = int(round(POST_FALL_S / DT))
+    f0, f1 = fall_frame, min(fall_frame + w, nf - 1)
+    limb_v = np.linalg.norm(rec["key_lin_vel"][f0:f1 + 1, list(LIMBS)], axis=-1)
+    limb_p = rec["key_pos"][f0:f1 + 1, list(LIMBS)]
+    path = np.linalg.norm(np.diff(limb_p, axis=0), axis=-1).sum(0)
+    tgt = rec["target"]  # step k -> frame k+1; rate at the steps producing frames f0+1..f1
+    prev = np.concatenate([tgt[:1], tgt[:-1]])
+    rate = np.abs(tgt - prev)[f0:f1] / DT
+    nsub = len(rec["tau"]) // len(rec["target"])
+    tau = rec["tau"][f0 * nsub:f1 * nsub]
+    qd = rec["qdot"][f0 * nsub:f1 * nsub]
+    end = rec_frame if rec_frame is not None else nf - 1
+    gate = rec["gate"][f0:f1, 1]
+    out.update({
+        "limb_speed_p95": float(np.percentile(limb_v, 95)),
+        "limb_path_length": float(path.mean()),
+        "joint_speed_p95": float(np.percentile(np.abs(rec["joint_vel"][f0:f1 + 1]), 95)),
+        "pd_target_rate_p95": float(np.percentile(rate, 95)) if rate.size else float("nan"),
+        "torque_p95": float(np.percentile(np.abs(tau), 95)) if tau.size else float("nan"),
+        "positive_energy_j": float(np.sum(np.maximum(tau * qd, 0.0)) * g1.SIM_DT),
+        "pelvis_displacement_m": float(np.linalg.norm(rec["root_pos"][end, :2] - rec["root_pos"][f0, :2])),
+        "gate_recovery_mean_post_fall": float(np.nanmean(gate)) if np.any(np.isfinite(gate)) else None,
+    })
+    return out
+
+
+# ====================================================================== task pool
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(policy_spec: str, refs_path: str) -> None:
+    _WORKER["runner"] = Runner(load_policy(policy_spec), read_references(refs_path))
+
+
+def _worker_run(task: tuple) -> tuple:
+    kind, key, kwargs = task
+    runner: Runner = _WORKER["runner"]
+    if kind == "tracking":
+        return task, runner.tracking_clip(key, **kwargs)
+    return task, runner.recovery_trial(key, **kwargs)
+
+
+def run_tasks(policy_spec: str, refs: Sequence[Reference], tasks: Sequence[tuple], workers: int | None = None,
+              tmp_dir: str | os.PathLike | None = None, progress: bool = True) -> list[dict]:
+    """Run ``("tracking", clip_index, kwargs)`` / ``("recovery", trial, kwargs)`` tasks on
+    ``workers`` processes (spawned; each loads the policy once). Results in task order."""
+    import multiprocessing as mp
+    import tempfile
+
+    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    with tempfile.TemporaryDirectory(dir=tmp_dir) as td:
+        refs_path = os.path.join(td, "refs.npz")
+        save_references(refs_path, refs)
+        results: dict[int, dict] = {}
+        t0 = time.perf_counter()
+        indexed = [(i, t) for i, t in enumerate(tasks)]
+
+        tty = sys.stderr.isatty()
+        every = max(1, len(tasks) // 10)
+
+        def report(done):
+            if progress and (tty or done % every == 0 or done == len(tasks)):
+                el = time.perf_counter() - t0
+                eta = el / done * (len(tasks) - done)
+                print(f"{chr(13) if tty else ''}  {done}/{len(tasks)} done, {el:6.1f} s elapsed, ETA {eta:6.1f} s",
+                      end="" if tty else "\n", file=sys.stderr, flush=True)
+
+        if workers == 1:
+            _worker_init(policy_spec, refs_path)
+            for n, (i, t) in enumerate(indexed, 1):
+                results[i] = _worker_run(t)[1]
+                report(n)
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(policy_spec, refs_path)) as pool:
+                for n, (i, res) in enumerate(pool.imap_unordered(_indexed_run, indexed), 1):
+                    results[i] = res
+                    report(n)
+        if progress and tty:
+            print(file=sys.stderr)
+    return [results[i] for i in range(len(tasks))]
+
+
+def _indexed_run(item: tuple) -> tuple:
+    i, task = item
+    return i, _worker_run(task)[1]
