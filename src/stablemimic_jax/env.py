@@ -240,8 +240,15 @@ class G1Env:
         data = mjx.kinematics(model, data)
         low = jnp.min(self._geom_lowest_z(data))
         dz = jnp.maximum(0.0, self.cfg.reset.floor_margin - low)
-        data = data.replace(qpos=data.qpos.at[2].add(dz))
-        return positions_and_velocities(model, data)
+        # A vertical root shift moves every frame by dz: shift the kinematics instead of redoing it.
+        # (The world body 0 and the floor geom stay put; every site and joint belongs to the robot.)
+        g = jnp.asarray(self.robot_geoms)
+        up = lambda x: x.at[..., 2].add(dz)
+        data = data.replace(qpos=data.qpos.at[2].add(dz), xpos=data.xpos.at[1:, 2].add(dz),
+                            xipos=data.xipos.at[1:, 2].add(dz), geom_xpos=data.geom_xpos.at[g, 2].add(dz),
+                            site_xpos=up(data.site_xpos), xanchor=up(data.xanchor))
+        data = mjx.com_pos(model, data)
+        return mjx.com_vel(model, data)
 
     def _geom_lowest_z(self, data):
         """Lowest world z of each robot collision geom (spheres and capsules)."""
