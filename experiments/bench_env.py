@@ -5,7 +5,8 @@
 Raw physics = `mjx.step` x 4 substeps (one policy step) of the nominal model, vmapped over the
 batch, started from the env's own reset states (half of them recovery resets, mostly lying).
 Env = `G1Env.step` (action -> substeps -> references -> kernels -> regimes -> observations ->
-auto-reset), vmapped. Both run as one `lax.scan` of `--steps` policy steps inside jit, so the
+auto-reset), vmapped; measured with the trainer's reset pool (one pre-computed reset per env
+per rollout, included in the time) and with a fresh reset computed inside every step. Both run as one `lax.scan` of `--steps` policy steps inside jit, so the
 ratio is the environment overhead on top of the physics. Prints one table; `--out` writes it.
 """
 
@@ -58,13 +59,29 @@ def bench(env, num_envs: int, steps: int) -> dict:
             return vstep(s, a, sampler), None
         return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
 
+    vstep_pool = jax.vmap(env.step, in_axes=(0, 0, None, 0))
+
+    @jax.jit
+    def rollout_pool(states, key):
+        # The trainer's convention: one pre-computed reset per env for the whole rollout.
+        pool = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), sampler)
+
+        def body(s, k):
+            a = 0.3 * jax.random.normal(k, (num_envs, 29))
+            return vstep_pool(s, a, sampler, pool), None
+        return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
+
     _, t_phys_compile = _time(physics, states.data)
     _, t_phys = _time(physics, states.data)
     _, t_env_compile = _time(rollout, states, jax.random.PRNGKey(1))
     _, t_env = _time(rollout, states, jax.random.PRNGKey(2))
+    _, t_pool_compile = _time(rollout_pool, states, jax.random.PRNGKey(1))
+    _, t_pool = _time(rollout_pool, states, jax.random.PRNGKey(2))
     phys_rate = num_envs * steps / t_phys
     env_rate = num_envs * steps / t_env
+    pool_rate = num_envs * steps / t_pool
     return dict(num_envs=num_envs, physics_sps=phys_rate, env_sps=env_rate, ratio=env_rate / phys_rate,
+                pool_sps=pool_rate, pool_ratio=pool_rate / phys_rate,
                 compile_reset_s=t_reset, compile_physics_s=t_phys_compile - t_phys,
                 compile_env_s=t_env_compile - t_env)
 
@@ -85,12 +102,14 @@ def main(argv=None) -> int:
             f"MJX impl={args.impl}, python {platform.python_version()}, {args.steps} policy steps "
             f"(x{env.n_substeps} substeps) per scan, solver iterations {env.mj_model.opt.iterations}/"
             f"{env.mj_model.opt.ls_iterations}")
-    rows = ["| envs | raw physics policy-steps/s | env policy-steps/s | env / physics | compile reset s "
-            "| compile physics s | compile env s |", "|---|---|---|---|---|---|---|"]
+    rows = ["| envs | raw physics policy-steps/s | env policy-steps/s (reset pool) | env / physics "
+            "(reset pool) | env policy-steps/s (reset every step) | env / physics (reset every step) "
+            "| compile reset s | compile physics s | compile env s |", "|---|---|---|---|---|---|---|---|---|"]
     print(head, flush=True)
     for n in args.num_envs:
         r = bench(env, n, args.steps)
-        rows.append(f"| {n} | {r['physics_sps']:,.0f} | {r['env_sps']:,.0f} | {r['ratio']:.2f} | "
+        rows.append(f"| {n} | {r['physics_sps']:,.0f} | {r['pool_sps']:,.0f} | {r['pool_ratio']:.2f} | "
+                    f"{r['env_sps']:,.0f} | {r['ratio']:.2f} | "
                     f"{r['compile_reset_s']:.1f} | {r['compile_physics_s']:.1f} | {r['compile_env_s']:.1f} |")
         print(rows[-1], flush=True)
     table = head + "\n\n" + "\n".join(rows) + "\n"

@@ -374,7 +374,15 @@ class G1Env:
                          jnp.where(state.regime == TRACKING, 1.0, 0.0))
 
     # ------------------------------------------------------------------ step
-    def step(self, state: State, action: jax.Array, sampler: SamplerState | None = None) -> State:
+    def step(self, state: State, action: jax.Array, sampler: SamplerState | None = None,
+             reset_state: State | None = None) -> State:
+        """One 50 Hz control step with auto-reset.
+
+        `reset_state`: an episode that ends is replaced by this state; by default a fresh
+        `reset` is computed inside the step (under vmap it is then computed for every env on
+        every step). The trainer passes one pre-computed reset per env for the whole rollout
+        (a reset pool), which removes that cost from the step.
+        """
         cfg = self.cfg
         rng, k_push, k_obs, k_reset, k_cd = jax.random.split(state.rng, 5)
         model = self.model_for(state.rand)
@@ -483,7 +491,7 @@ class G1Env:
             start_library=state.start_library, start_bin=state.start_bin)
 
         # ---- auto-reset: one lax.scan rollout never leaves jit
-        fresh = self.reset(k_reset, sampler)
+        fresh = self.reset(k_reset, sampler) if reset_state is None else reset_state
         nxt = nxt.replace(rng=rng, reward=reward, done=done.astype(jnp.float32),
                           truncation=truncation.astype(jnp.float32), ep_return=ep_return, info=info)
         out = jax.tree.map(lambda r, s: jnp.where(done, r, s), fresh.replace(info=info), nxt)
