@@ -1,0 +1,770 @@
+"""StableMimic PPO training loop (Brax / purejaxrl style): one jit-compiled rollout + update.
+
+Data flow of one iteration (``train_step = update . rollout``):
+
+  rollout(ts):  lax.scan over ``rollout_steps`` control steps of all envs (vmapped G1Env.step,
+                sampler broadcast): normalize obs with the current running statistics, actor ->
+                Gaussian (mean, log_std) -> sampled action, critic -> value; store obs, critic obs,
+                action, log-prob, mean, log-std, value, reward, done, truncation and the privileged
+                gate target / regime / transition flags of the step. Bootstrap value V(s_T).
+  update(ts, traj):  GAE (failures cut, time-outs bootstrapped with the value of the obs of that
+                step: rsl_rl's ``truncation_values = values``) -> ``epochs`` x ``minibatches``
+                (nested lax.scan; minibatches split the ENV axis, env indices reshuffled every
+                epoch, whole time sequences kept) of ``ppo_loss`` with
+                adam + global grad-norm clip, the learning rate adapted from each minibatch's
+                approx KL (rsl_rl rule, the lr lives in the optimizer state through
+                ``optax.inject_hyperparams``) -> failure-adaptive sampler update from the episodes
+                that finished in the rollout -> normalizer update with the rollout obs (after the
+                epochs by default, see ``PPOConfig.normalize_before_update``) -> metrics.
+
+The host loop (``train``) times rollout and update separately (block_until_ready), logs a plain
+text progress line, TensorBoard scalars (tensorboardX) and ``metrics.csv``, and writes orbax
+checkpoints ``<run>/checkpoints/ckpt_<iteration>`` (orbax writes a tmp dir and renames it) with a
+JSON sidecar ``ckpt_<iteration>.json`` written atomically after the checkpoint is final; a
+checkpoint counts as complete only when both exist, so a process killed mid-save leaves the
+previous checkpoint as the latest.
+
+Python API:
+  cfg = make_config("moe", size="smoke", overrides=["ppo.entropy_coef=0.01"])
+  trainer = Trainer(cfg)            # validates config, loads motions, builds env/networks (no compile)
+  ts = trainer.init()               # TrainingState (jit of the vmapped reset)
+  ts, traj = trainer.rollout(ts)    # compiled on first call; ``trainer.compile_s`` records the time
+  ts, metrics = trainer.update(ts, traj)
+  ts, metrics = trainer.train_step(ts)  # the fused single jit
+  train(cfg, out_dir, resume=None)  # the full loop with logging and checkpoints
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import re
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from brax.training.acme import running_statistics
+from flax import struct
+
+from stablemimic_jax import g1
+from stablemimic_jax import networks as N
+from stablemimic_jax.config import EnvConfig, apply_overrides
+from stablemimic_jax.losses import PPOBatch, PPOLossConfig, adaptive_lr, gae, ppo_loss
+from stablemimic_jax.sampler import SamplerState, update_failures
+
+PRESETS = ("moe", "mlp", "tracking_only")
+SIZES = ("full", "smoke")
+ACTORS = ("moe", "mlp")
+REGIME_NAMES = ("tracking", "recovery", "transition")
+
+_REPO = Path(__file__).resolve().parents[2]
+DEFAULT_MOTIONS = (str(_REPO / "motions" / "dance_default.csv"),)
+DEFAULT_GETUP_MOTIONS = (str(_REPO / "motions" / "getup_prone.csv"), str(_REPO / "motions" / "getup_supine.csv"))
+
+
+# ====================================================================== configuration
+@dataclass(frozen=True)
+class PPOConfig:
+    """The learner (rsl_rl PPO as used by BeyondMimic, plus the StableMimic gate losses).
+
+    Batch: ``num_envs`` x ``rollout_steps`` samples per iteration, ``epochs`` passes of
+    ``minibatches`` minibatches split along the env axis (time order kept inside a minibatch, as
+    the gate temporal-consistency term needs consecutive steps).
+
+    Loss weights: ``entropy_coef`` 0.05 follows the paper brief (rsl_rl's BeyondMimic config uses
+    0.005). ``alignment_coef`` is the paper's "transition 4.0", read as the weight 4.0 of the
+    transition expert-alignment term ``mean_{transition samples} ||mu_motion - mu_recovery||^2``
+    (the term is only evaluated on transition samples). ``gate_ce_coef`` / ``consistency_coef``
+    weight the gate cross-entropy and the gate temporal consistency. The three gate terms are 0
+    for the MLP actor.
+
+    Learning rate: adam at ``learning_rate`` adapted every minibatch from the approx KL between
+    the rollout policy and the current one, rsl_rl rule: ``kl > 2 desired_kl -> lr / 1.5``,
+    ``0 < kl < desired_kl / 2 -> lr * 1.5``, clipped to ``[lr_min, lr_max]``
+    (``schedule="fixed"`` keeps it constant). Gradients are clipped to global norm
+    ``max_grad_norm`` (actor and critic together, as torch's clip_grad_norm_ over all params).
+    """
+
+    num_envs: int = 4096
+    rollout_steps: int = 24
+    epochs: int = 5
+    minibatches: int = 4
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    value_coef: float = 1.0
+    value_clipped: bool = True
+    entropy_coef: float = 0.05
+    learning_rate: float = 1e-3
+    schedule: str = "adaptive"        # "adaptive" (rsl_rl KL rule) or "fixed"
+    desired_kl: float = 0.01
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
+    max_grad_norm: float = 1.0
+    gate_ce_coef: float = 0.1
+    consistency_coef: float = 0.01
+    alignment_coef: float = 4.0       # the paper's "transition 4.0" (see the docstring)
+    gate_tau: float = 1.0
+    init_std: float = 1.0
+    normalizer_std_eps: float = 1e-4  # added to the running variance (std >= 0.01, as rsl_rl's eps)
+    # Observation normalizer update with the rollout's obs: after the epochs (default: the loss
+    # then normalizes with the statistics the rollout acted with, so the PPO ratio and the approx
+    # KL start at exactly 1 / 0 and the first iteration's jump from identity statistics does not
+    # collapse the adaptive lr), or before them (brax's order).
+    normalize_before_update: bool = False
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: preset, actor kind, motions, env, learner, loop cadence.
+
+    ``preset`` is the method (``moe`` paper / ``mlp`` Single-MLP actor / ``tracking_only``
+    BeyondMimic-style baseline), ``size`` ``full`` (4096 envs) or ``smoke`` (a few-minute CPU run).
+    ``clip_frames`` > 0 truncates every motion clip to its first frames (quick trials and tests).
+    ``checkpoint_every`` 0 saves only at the end of the run (a checkpoint is always written at the
+    last iteration).
+    """
+
+    preset: str = "moe"
+    size: str = "full"
+    actor: str = "moe"
+    iterations: int = 30_000          # rsl_rl BeyondMimic max_iterations
+    checkpoint_every: int = 500
+    log_every: int = 1
+    seed: int = 0
+    motions: tuple[str, ...] = DEFAULT_MOTIONS
+    getup_motions: tuple[str, ...] = DEFAULT_GETUP_MOTIONS
+    clip_frames: int = 0
+    keep_checkpoints: int = 5         # newest complete checkpoints kept (0: all); ~360 MB each at 4096 envs
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+
+def make_config(preset: str = "moe", size: str = "full", overrides: list[str] | tuple[str, ...] = (),
+                **fields: Any) -> TrainConfig:
+    """Preset config: ``moe`` | ``mlp`` | ``tracking_only``, sized ``full`` | ``smoke``.
+
+    ``fields`` replace top-level TrainConfig fields (e.g. ``iterations=2``), then ``overrides``
+    (``"ppo.num_envs=8"``, ``"env.reset.recovery_fraction=0"``) are applied. Validated."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if size not in SIZES:
+        raise ValueError(f"unknown size preset {size!r}; choose one of {', '.join(SIZES)}")
+    env, ppo, actor = EnvConfig(), PPOConfig(), "moe"
+    if preset == "mlp":
+        actor = "mlp"
+    elif preset == "tracking_only":
+        actor = "mlp"
+        env = dataclasses.replace(env, reset=dataclasses.replace(env.reset, recovery_fraction=0.0))
+        ppo = dataclasses.replace(ppo, gate_ce_coef=0.0, consistency_coef=0.0, alignment_coef=0.0)
+    cfg = TrainConfig(preset=preset, size=size, actor=actor, env=env, ppo=ppo)
+    if size == "smoke":
+        cfg = dataclasses.replace(cfg, iterations=3, checkpoint_every=0, log_every=1,
+                                  ppo=dataclasses.replace(cfg.ppo, num_envs=32))
+    if fields:
+        cfg = dataclasses.replace(cfg, **fields)
+    cfg = apply_overrides(cfg, list(overrides))
+    validate_config(cfg)
+    return cfg
+
+
+def validate_config(cfg: TrainConfig) -> None:
+    """Raise ValueError with a clear message for an inconsistent config (before any compile)."""
+    p = cfg.ppo
+    errs = []
+    if cfg.preset not in PRESETS:
+        errs.append(f"unknown preset {cfg.preset!r}; choose one of {', '.join(PRESETS)}")
+    if cfg.size not in SIZES:
+        errs.append(f"unknown size preset {cfg.size!r}; choose one of {', '.join(SIZES)}")
+    if cfg.actor not in ACTORS:
+        errs.append(f"unknown actor {cfg.actor!r}; choose one of {', '.join(ACTORS)}")
+    for name in ("num_envs", "rollout_steps", "epochs", "minibatches"):
+        if getattr(p, name) < 1:
+            errs.append(f"ppo.{name} must be >= 1, got {getattr(p, name)}")
+    if p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % p.minibatches:
+        errs.append(f"ppo.num_envs ({p.num_envs}) must be divisible by ppo.minibatches ({p.minibatches}): "
+                    "minibatches split the env axis")
+    if not 0.0 < p.gamma <= 1.0:
+        errs.append(f"ppo.gamma must be in (0, 1], got {p.gamma}")
+    if not 0.0 <= p.lam <= 1.0:
+        errs.append(f"ppo.lam must be in [0, 1], got {p.lam}")
+    for name in ("clip", "learning_rate", "desired_kl", "lr_min", "lr_max", "max_grad_norm", "gate_tau",
+                 "init_std"):
+        if not getattr(p, name) > 0.0:
+            errs.append(f"ppo.{name} must be > 0, got {getattr(p, name)}")
+    if p.lr_min > p.lr_max:
+        errs.append(f"ppo.lr_min ({p.lr_min}) must be <= ppo.lr_max ({p.lr_max})")
+    for name in ("value_coef", "entropy_coef", "gate_ce_coef", "consistency_coef", "alignment_coef",
+                 "normalizer_std_eps"):
+        if getattr(p, name) < 0.0:
+            errs.append(f"ppo.{name} must be >= 0, got {getattr(p, name)}")
+    if p.schedule not in ("adaptive", "fixed"):
+        errs.append(f"ppo.schedule must be 'adaptive' or 'fixed', got {p.schedule!r}")
+    if cfg.iterations < 1:
+        errs.append(f"iterations must be >= 1, got {cfg.iterations}")
+    if cfg.checkpoint_every < 0:
+        errs.append(f"checkpoint_every must be >= 0 (0: only at the end), got {cfg.checkpoint_every}")
+    if cfg.keep_checkpoints < 0:
+        errs.append(f"keep_checkpoints must be >= 0 (0: keep all), got {cfg.keep_checkpoints}")
+    if cfg.log_every < 1:
+        errs.append(f"log_every must be >= 1, got {cfg.log_every}")
+    if cfg.clip_frames < 0 or cfg.clip_frames == 1:
+        errs.append(f"clip_frames must be 0 (keep whole clips) or >= 2, got {cfg.clip_frames}")
+    if not cfg.motions:
+        errs.append("no command motions given")
+    if not cfg.getup_motions:
+        errs.append("no get-up motions given")
+    rf = cfg.env.reset.recovery_fraction
+    if not 0.0 <= rf <= 1.0:
+        errs.append(f"env.reset.recovery_fraction must be in [0, 1], got {rf}")
+    if errs:
+        raise ValueError("; ".join(errs))
+
+
+def config_to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Inverse of ``config_to_dict`` (lists back to tuples); unknown keys are an error."""
+    return _from_dict(TrainConfig(), d, "config")
+
+
+def _from_dict(default, d: dict, where: str):
+    names = {f.name for f in dataclasses.fields(default)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}")
+    kw = {}
+    for k, v in d.items():
+        cur = getattr(default, k)
+        if dataclasses.is_dataclass(cur):
+            kw[k] = _from_dict(cur, v, f"{where}.{k}")
+        elif isinstance(cur, tuple):
+            kw[k] = tuple(v)
+        else:
+            kw[k] = v
+    return dataclasses.replace(default, **kw)
+
+
+# ====================================================================== state
+@struct.dataclass
+class TrainingState:
+    """Everything a run needs to continue exactly (all leaves are arrays; checkpointed whole)."""
+
+    params: Any               # {"actor": ..., "critic": ...}
+    opt_state: Any            # optax state; the adaptive lr is opt_state.hyperparams["learning_rate"]
+    normalizer: Any           # {"actor", "critic"} running statistics
+    sampler: SamplerState     # failure-adaptive reset sampler
+    env_state: Any            # batched G1Env State (num_envs leading axis)
+    lr: jax.Array             # () current learning rate (mirror of the optimizer's hyperparameter)
+    iteration: jax.Array      # () int32 completed iterations
+    env_steps: jax.Array      # (2,) int32 [high, low] env steps = high * 2**30 + low (no int64 on jax)
+    rng: jax.Array            # PRNG key (raw uint32)
+
+
+_STEP_BASE = 1 << 30
+
+
+def env_steps_of(ts: TrainingState) -> int:
+    hi, lo = (int(v) for v in np.asarray(jax.device_get(ts.env_steps)))
+    return hi * _STEP_BASE + lo
+
+
+def _add_env_steps(c: jax.Array, n: int) -> jax.Array:
+    lo = c[1] + n
+    return jnp.stack([c[0] + lo // _STEP_BASE, lo % _STEP_BASE]).astype(jnp.int32)
+
+
+class Transition(NamedTuple):
+    """Time-major rollout ``(T, B, ...)``; ``bootstrap_value`` is ``(B,)``."""
+
+    obs: jax.Array
+    critic_obs: jax.Array
+    actions: jax.Array
+    log_prob: jax.Array
+    mean: jax.Array
+    log_std: jax.Array        # (T, B, 1)
+    values: jax.Array
+    rewards: jax.Array
+    dones: jax.Array
+    truncations: jax.Array
+    gate_target: jax.Array    # (T, B, 2)
+    regime: jax.Array
+    is_transition: jax.Array
+    motion_weight: jax.Array  # (T, B) gate weight of the motion expert (1 for the MLP actor)
+    info: dict                # per-step scalars used by metrics and the sampler update
+    bootstrap_value: jax.Array
+
+
+_INFO_KEYS = ("failed", "recovered", "recovery_failed", "tracking_failed", "timeout", "episode_length",
+              "episode_return", "start_library", "start_bin", "reward_task")
+
+
+def _strong(tree):
+    """Drop weak types so that restored checkpoints match the compiled signatures exactly."""
+    return jax.tree.map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, tree)
+
+
+def _masked_mean(x, mask):
+    mask = mask.astype(jnp.float32)
+    n = jnp.sum(mask)
+    return jnp.where(n > 0, jnp.sum(x * mask) / jnp.maximum(n, 1.0), jnp.nan)
+
+
+def _make_optimizer(max_grad_norm: float, learning_rate: float) -> optax.GradientTransformation:
+    def chain(learning_rate):
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(learning_rate))
+
+    return optax.inject_hyperparams(chain)(learning_rate=learning_rate)
+
+
+class _Compiled:
+    """A jitted function compiled ahead of time on its first call (compile time recorded)."""
+
+    def __init__(self, fn: Callable, donate: tuple[int, ...], name: str):
+        self.name = name
+        self._jit = jax.jit(fn, donate_argnums=donate)
+        self._exe = None
+        self.compile_s: float | None = None
+
+    def __call__(self, *args):
+        if self._exe is None:
+            t0 = time.perf_counter()
+            self._exe = self._jit.lower(*args).compile()
+            self.compile_s = time.perf_counter() - t0
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+            return self._exe(*args)
+
+
+# ====================================================================== motions / trainer
+def load_libraries(cfg: TrainConfig):
+    """Command and get-up MotionLibrary (key bodies only). Raises MotionFormatError on bad files."""
+    from stablemimic_jax.motion import MOTION_ARRAYS, MotionLibrary, load_motions
+
+    def lib(paths):
+        motions = load_motions(list(paths))
+        if cfg.clip_frames:
+            motions = [{k: (v[:cfg.clip_frames] if k in MOTION_ARRAYS else v) for k, v in m.items()}
+                       for m in motions]
+        return MotionLibrary.from_motions(motions, body_names=g1.KEY_BODIES)
+
+    return lib(cfg.motions), lib(cfg.getup_motions)
+
+
+class Trainer:
+    """Env, networks, optimizer and the compiled rollout / update / train_step of one config."""
+
+    def __init__(self, cfg: TrainConfig, command=None, getup=None):
+        validate_config(cfg)
+        from stablemimic_jax.env import G1Env  # heavy import (mujoco / mjx)
+
+        self.cfg = cfg
+        if command is None or getup is None:
+            command, getup = load_libraries(cfg)
+        self.env = G1Env(command, getup, cfg.env)
+        p = cfg.ppo
+        self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std)
+        self.optimizer = _make_optimizer(p.max_grad_norm, p.learning_rate)
+        self.loss_config = PPOLossConfig(
+            entropy_coef=p.entropy_coef, alignment_coef=p.alignment_coef, clip=p.clip,
+            value_coef=p.value_coef, value_clipped=p.value_clipped, gate_ce_coef=p.gate_ce_coef,
+            consistency_coef=p.consistency_coef)
+        self._vreset = jax.vmap(self.env.reset, in_axes=(0, None))
+        self._vstep = jax.vmap(self.env.step, in_axes=(0, 0, None))
+        self._init = _Compiled(self._init_fn, (), "init")
+        self.rollout = _Compiled(self._rollout_fn, (0,), "rollout")
+        self.update = _Compiled(self._update_fn, (0,), "update")
+        self.train_step = _Compiled(self._train_step_fn, (0,), "train_step")
+
+    # ------------------------------------------------------------------ init
+    def init_params(self, seed: int | None = None):
+        """Network params only (no env compile): for summaries and dry runs."""
+        key = jax.random.PRNGKey(self.cfg.seed if seed is None else seed)
+        return self.networks.init(jax.random.split(key, 3)[0])
+
+    def _init_fn(self, key):
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        params = self.networks.init(k_net)
+        opt_state = self.optimizer.init(params)
+        sampler = self.env.init_sampler()
+        env_state = self._vreset(jax.random.split(k_env, self.cfg.ppo.num_envs), sampler)
+        # Identity statistics until the first update (seeding them from the reset observations
+        # would give the all-zero last-action dims a 0.01 std and blow them up 100x in iteration 1).
+        norm = N.init_normalizer_params(std_eps=self.cfg.ppo.normalizer_std_eps)
+        ts = TrainingState(params=params, opt_state=opt_state, normalizer=norm, sampler=sampler,
+                           env_state=env_state, lr=jnp.asarray(self.cfg.ppo.learning_rate, jnp.float32),
+                           iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros(2, jnp.int32), rng=k_run)
+        return _strong(ts)
+
+    def init(self, seed: int | None = None) -> TrainingState:
+        return self._init(jax.random.PRNGKey(self.cfg.seed if seed is None else seed))
+
+    def abstract_state(self) -> TrainingState:
+        """Shapes/dtypes of a TrainingState (restore target), without compiling anything."""
+        return jax.eval_shape(self._init_fn, jax.random.PRNGKey(0))
+
+    # ------------------------------------------------------------------ rollout
+    def _policy(self, params, norm, obs, critic_obs, key):
+        nets = self.networks
+        mean, log_std, aux = nets.actor_apply(params, running_statistics.normalize(obs, norm["actor"]))
+        value = nets.critic_apply(params, running_statistics.normalize(critic_obs, norm["critic"]))
+        action = N.sample(key, mean, log_std)
+        lp = N.log_prob(mean, log_std, action)
+        w = aux["gate_weights"][..., N.GATE_MOTION] if "gate_weights" in aux else jnp.ones(mean.shape[:-1])
+        return action, lp, mean, jnp.broadcast_to(log_std, mean.shape[:-1] + (1,)), value, w
+
+    def _rollout_fn(self, ts: TrainingState):
+        rng, k_roll = jax.random.split(ts.rng)
+        params, norm, sampler = ts.params, ts.normalizer, ts.sampler
+
+        def body(env_state, key):
+            action, lp, mean, log_std, value, w = self._policy(params, norm, env_state.obs,
+                                                               env_state.critic_obs, key)
+            nxt = self._vstep(env_state, action, sampler)
+            info = nxt.info
+            out = dict(obs=env_state.obs, critic_obs=env_state.critic_obs, actions=action, log_prob=lp,
+                       mean=mean, log_std=log_std, values=value, rewards=nxt.reward, dones=nxt.done,
+                       truncations=nxt.truncation, gate_target=info["gate_target"], regime=info["regime"],
+                       is_transition=info["is_transition"], motion_weight=w,
+                       info={k: info[k] for k in _INFO_KEYS})
+            return nxt, out
+
+        keys = jax.random.split(k_roll, self.cfg.ppo.rollout_steps)
+        env_state, out = jax.lax.scan(body, ts.env_state, keys)
+        boot = self.networks.critic_apply(params, running_statistics.normalize(env_state.critic_obs,
+                                                                               norm["critic"]))
+        traj = Transition(bootstrap_value=boot, **out)
+        return _strong(ts.replace(env_state=env_state, rng=rng)), traj
+
+    # ------------------------------------------------------------------ update
+    def _update_fn(self, ts: TrainingState, traj: Transition):
+        p = self.cfg.ppo
+        B, M = p.num_envs, p.minibatches
+        rng, k_epochs = jax.random.split(ts.rng)
+        terminal = traj.dones * (1.0 - traj.truncations)
+        advantages, targets = gae(traj.rewards, traj.values, traj.bootstrap_value, terminal, traj.truncations,
+                                  traj.values, p.gamma, p.lam)
+        new_norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs)
+        norm = new_norm if p.normalize_before_update else ts.normalizer
+        batch = PPOBatch(actor_obs=traj.obs, critic_obs=traj.critic_obs, actions=traj.actions,
+                         log_prob=traj.log_prob, mean=traj.mean, log_std=traj.log_std, advantages=advantages,
+                         value_targets=targets, values=traj.values, gate_target=traj.gate_target,
+                         regime=traj.regime, dones=traj.dones, is_transition=traj.is_transition)
+        grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+
+        def minibatch(carry, idx):
+            params, opt_state = carry
+            mb = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), batch)
+            (_, m), grads = grad_fn(params, self.networks, norm, mb, self.loss_config)
+            lr = opt_state.hyperparams["learning_rate"]
+            if p.schedule == "adaptive":  # rsl_rl: KL of this minibatch sets the lr of this step
+                lr = adaptive_lr(lr, m["approx_kl"], p.desired_kl, p.lr_min, p.lr_max)
+            opt_state = opt_state._replace(hyperparams={**opt_state.hyperparams, "learning_rate": lr})
+            updates, opt_state = self.optimizer.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            m = dict(m, lr=lr, grad_norm=optax.tree.norm(grads))
+            return (params, opt_state), m
+
+        def epoch(carry, key):
+            idx = jax.random.permutation(key, B).reshape(M, B // M)
+            return jax.lax.scan(minibatch, carry, idx)
+
+        (params, opt_state), lm = jax.lax.scan(epoch, (ts.params, ts.opt_state),
+                                               jax.random.split(k_epochs, p.epochs))
+        lr = opt_state.hyperparams["learning_rate"]
+
+        # ---- failure-adaptive sampler from the episodes that ended in this rollout
+        info = traj.info
+        done = traj.dones > 0
+        failed = info["failed"]
+        ema = self.cfg.env.reset.failure_ema
+        sampler = ts.sampler
+        fin_cmd = done & (info["start_library"] == 0)
+        fin_get = done & (info["start_library"] == 1)
+        sampler = SamplerState(
+            cmd_failure=update_failures(sampler.cmd_failure, jnp.where(fin_cmd, info["start_bin"], 0),
+                                        fin_cmd, failed, ema),
+            get_failure=update_failures(sampler.get_failure, jnp.where(fin_get, info["start_bin"], 0),
+                                        fin_get, failed, ema))
+
+        metrics = self._metrics(traj, lm, lr)
+        ts = ts.replace(params=params, opt_state=opt_state, normalizer=new_norm, sampler=sampler, lr=lr,
+                        iteration=ts.iteration + 1, env_steps=_add_env_steps(ts.env_steps, B * p.rollout_steps),
+                        rng=rng)
+        return _strong(ts), metrics
+
+    def _metrics(self, traj: Transition, lm: dict, lr) -> dict:
+        info = traj.info
+        done = traj.dones > 0
+        m = {
+            "rollout/reward": jnp.mean(traj.rewards),
+            "rollout/reward_task": jnp.mean(info["reward_task"]),
+            "rollout/value": jnp.mean(traj.values),
+            "episode/finished": jnp.sum(done.astype(jnp.float32)),
+            "episode/length": _masked_mean(info["episode_length"].astype(jnp.float32), done),
+            "episode/return": _masked_mean(info["episode_return"], done),
+            "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
+            "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
+            "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
+            "counts/recoveries": jnp.sum(info["recovered"].astype(jnp.float32)),
+            "counts/timeouts": jnp.sum(info["timeout"].astype(jnp.float32)),
+        }
+        for k, name in enumerate(REGIME_NAMES):
+            in_k = traj.regime == k
+            m[f"regime/frac_{name}"] = jnp.mean(in_k.astype(jnp.float32))
+            if self.cfg.actor == "moe":
+                m[f"gate/motion_weight_{name}"] = _masked_mean(traj.motion_weight, in_k)
+        for k in ("loss", "surrogate", "value", "entropy", "gate_ce", "gate_consistency", "expert_alignment"):
+            m[f"loss/{k}"] = jnp.mean(lm[k])
+        m["ppo/approx_kl"] = jnp.mean(lm["approx_kl"])
+        m["ppo/clip_fraction"] = jnp.mean(lm["clip_fraction"])
+        m["ppo/std"] = jnp.mean(lm["std"])
+        m["ppo/grad_norm"] = jnp.mean(lm["grad_norm"])
+        m["ppo/lr"] = lr
+        return m
+
+    # ------------------------------------------------------------------ fused
+    def _train_step_fn(self, ts: TrainingState):
+        ts, traj = self._rollout_fn(ts)
+        return self._update_fn(ts, traj)
+
+    @property
+    def compile_s(self) -> dict[str, float]:
+        return {c.name: c.compile_s for c in (self._init, self.rollout, self.update, self.train_step)
+                if c.compile_s is not None}
+
+    # ------------------------------------------------------------------ checkpoints
+    def restore(self, path: str | os.PathLike) -> TrainingState:
+        return restore_checkpoint(path, self.abstract_state())
+
+
+# ====================================================================== checkpoints
+_CKPT_RE = re.compile(r"^ckpt_(\d+)$")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _leaf_paths(tree) -> list[str]:
+    return [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+def _nonempty(leaves) -> dict[str, Any]:
+    """orbax cannot store zero-size arrays (mjx.Data has some): they are rebuilt on restore."""
+    return {f"leaf_{i:05d}": x for i, x in enumerate(leaves) if int(np.prod(x.shape)) > 0}
+
+
+def save_checkpoint(run_dir: str | os.PathLike, ts: TrainingState, cfg: TrainConfig, keep: int = 0) -> Path:
+    """``<run>/checkpoints/ckpt_<it>`` (orbax, tmp dir + rename) then its JSON sidecar (atomic).
+
+    The orbax item is ``{"leaf_<i>": array}`` over the flattened TrainingState (zero-size leaves
+    left out); the sidecar holds iteration, env steps, config and the leaf paths (checked on
+    restore, so a structure change gives a clear error instead of a silent mix-up). ``keep`` > 0
+    then deletes all but the newest ``keep`` complete checkpoints."""
+    import orbax.checkpoint as ocp
+
+    it = int(jax.device_get(ts.iteration))
+    root = Path(run_dir).resolve() / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / f"ckpt_{it:08d}"
+    ckptr = ocp.StandardCheckpointer()
+    ckptr.save(path, _nonempty(jax.tree.leaves(ts)), force=True)
+    ckptr.wait_until_finished()
+    ckptr.close()
+    meta = dict(iteration=it, env_steps=env_steps_of(ts), time=time.time(), config=config_to_dict(cfg),
+                leaf_paths=_leaf_paths(ts))
+    _atomic_write_text(root / f"ckpt_{it:08d}.json", json.dumps(meta, indent=1))
+    if keep > 0:
+        import shutil
+        for old in complete_checkpoints(root)[:-keep]:
+            old.with_suffix(".json").unlink()  # sidecar first: a half-deleted one is never "complete"
+            shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def complete_checkpoints(path: str | os.PathLike) -> list[Path]:
+    """Complete checkpoints (directory + JSON sidecar) under a run folder or its checkpoints/
+    folder, by iteration. orbax tmp dirs and checkpoints without a sidecar are ignored."""
+    root = Path(path)
+    if (root / "checkpoints").is_dir():
+        root = root / "checkpoints"
+    found = []
+    if root.is_dir():
+        for d in root.iterdir():
+            mt = _CKPT_RE.match(d.name)
+            if mt and d.is_dir() and d.with_suffix(".json").is_file():
+                found.append((int(mt.group(1)), d))
+    return [d for _, d in sorted(found)]
+
+
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """A checkpoint dir itself, or the latest complete checkpoint of a run folder."""
+    p = Path(path)
+    if _CKPT_RE.match(p.name) and p.is_dir():
+        if not p.with_suffix(".json").is_file():
+            raise FileNotFoundError(f"{p}: incomplete checkpoint (no {p.name}.json sidecar)")
+        return p
+    ckpts = complete_checkpoints(p)
+    if not ckpts:
+        raise FileNotFoundError(f"{p}: no complete checkpoint found (expected checkpoints/ckpt_<iteration>/ "
+                                "with its .json sidecar)")
+    return ckpts[-1]
+
+
+def checkpoint_config(path: str | os.PathLike) -> TrainConfig:
+    ck = resolve_checkpoint(path)
+    return config_from_dict(json.loads(ck.with_suffix(".json").read_text())["config"])
+
+
+def restore_checkpoint(path: str | os.PathLike, target: TrainingState) -> TrainingState:
+    """Restore into the structure of ``target`` (arrays or ShapeDtypeStructs)."""
+    import orbax.checkpoint as ocp
+
+    ck = resolve_checkpoint(path).resolve()
+    saved_paths = json.loads(ck.with_suffix(".json").read_text()).get("leaf_paths")
+    paths = _leaf_paths(target)
+    if saved_paths is not None and saved_paths != paths:
+        diff = sorted(set(saved_paths) ^ set(paths))[:5]
+        raise ValueError(f"{ck}: checkpoint structure differs from this trainer's TrainingState "
+                         f"(e.g. {diff})")
+    leaves, treedef = jax.tree.flatten(target)
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    abstract = {k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+                for k, x in _nonempty(leaves).items()}
+    ckptr = ocp.StandardCheckpointer()
+    restored = ckptr.restore(ck, abstract)
+    ckptr.close()
+    out = [restored.get(f"leaf_{i:05d}", None) for i in range(len(leaves))]
+    out = [jnp.zeros(x.shape, x.dtype) if o is None else o for o, x in zip(out, leaves)]
+    return _strong(jax.tree.unflatten(treedef, out))
+
+
+# ====================================================================== logging
+class RunLogger:
+    """Plain-text progress lines, TensorBoard scalars and metrics.csv (appended on resume)."""
+
+    def __init__(self, run_dir: Path, total_iterations: int, tensorboard: bool = True, stream=None):
+        self.run_dir = run_dir
+        self.total = total_iterations
+        self.stream = stream or sys.stdout
+        self.csv_path = run_dir / "metrics.csv"
+        self._fields: list[str] | None = None
+        if self.csv_path.exists():
+            with open(self.csv_path, newline="") as f:
+                header = next(csv.reader(f), None)
+            self._fields = header or None
+        self.tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+            self.tb = SummaryWriter(logdir=str(run_dir / "tb"))
+
+    def log(self, iteration: int, env_steps: int, metrics: dict[str, float]) -> None:
+        row = {"iteration": iteration, "env_steps": env_steps, **metrics}
+        if self._fields is None:
+            self._fields = list(row)
+            with open(self.csv_path, "w", newline="") as f:
+                csv.writer(f).writerow(self._fields)
+        with open(self.csv_path, "a", newline="") as f:
+            csv.writer(f).writerow([_fmt_csv(row.get(k, "")) for k in self._fields])
+        if self.tb is not None:
+            for k, v in metrics.items():
+                if math.isfinite(v):  # e.g. no transition sample yet: NaN stays in the CSV only
+                    self.tb.add_scalar(k, v, global_step=iteration)
+            self.tb.flush()
+        print(progress_line(iteration, self.total, metrics), file=self.stream, flush=True)
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _fmt_csv(v):
+    return f"{v:.8g}" if isinstance(v, float) else v
+
+
+def progress_line(iteration: int, total: int, m: dict[str, float]) -> str:
+    width = len(str(total))
+    parts = [f"it {iteration:>{width}}/{total}",
+             f"{m.get('perf/env_steps_per_s', float('nan')):>9,.0f} steps/s",
+             f"rollout {m.get('time/rollout_s', float('nan')):.2f}s update {m.get('time/update_s', float('nan')):.2f}s",
+             f"reward {m['rollout/reward']:+.4f}",
+             f"ep_len {m['episode/length']:6.1f}",
+             f"ep_ret {m['episode/return']:+8.2f}"]
+    if "gate/motion_weight_tracking" in m:
+        parts.append("gate w_motion trk {:.2f} rec {:.2f} trn {:.2f}".format(
+            *(m[f"gate/motion_weight_{n}"] for n in REGIME_NAMES)))
+    parts.append(f"kl {m['ppo/approx_kl']:.4f} lr {m['ppo/lr']:.1e} std {m['ppo/std']:.2f}")
+    return " | ".join(parts)
+
+
+# ====================================================================== loop
+def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLike | None = None,
+          trainer: Trainer | None = None, tensorboard: bool = True, stream=None) -> TrainingState:
+    """Run (or continue from ``resume``: a run folder or checkpoint dir) up to ``cfg.iterations``."""
+    stream = stream or sys.stdout
+    validate_config(cfg)
+    trainer = trainer or Trainer(cfg)
+    run_dir = Path(out_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _atomic_write_text(run_dir / "config.json", json.dumps(config_to_dict(cfg), indent=2))
+
+    t0 = time.perf_counter()
+    if resume is not None:
+        ck = resolve_checkpoint(resume)
+        ts = trainer.restore(ck)
+        print(f"resumed from {ck} at iteration {int(ts.iteration)}", file=stream, flush=True)
+    else:
+        ts = trainer.init()
+        jax.block_until_ready(ts)
+        print(f"init (env reset of {cfg.ppo.num_envs} envs): compile {trainer.compile_s.get('init', 0):.1f}s, "
+              f"total {time.perf_counter() - t0:.1f}s", file=stream, flush=True)
+
+    logger = RunLogger(run_dir, cfg.iterations, tensorboard=tensorboard, stream=stream)
+    it = int(jax.device_get(ts.iteration))
+    samples = cfg.ppo.num_envs * cfg.ppo.rollout_steps
+    try:
+        while it < cfg.iterations:
+            first = trainer.rollout._exe is None or trainer.update._exe is None
+            ta = time.perf_counter()
+            ts, traj = trainer.rollout(ts)
+            jax.block_until_ready(traj)
+            tb = time.perf_counter()
+            ts, metrics = trainer.update(ts, traj)
+            jax.block_until_ready(metrics)
+            tc = time.perf_counter()
+            it += 1
+            comp = trainer.compile_s
+            t_roll = (tb - ta) - (comp.get("rollout", 0.0) if first else 0.0)
+            t_upd = (tc - tb) - (comp.get("update", 0.0) if first else 0.0)
+            if first:
+                print(f"compiled rollout in {comp.get('rollout', 0):.1f}s, update in {comp.get('update', 0):.1f}s",
+                      file=stream, flush=True)
+            if it % cfg.log_every == 0 or it == cfg.iterations:
+                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                m["time/rollout_s"] = t_roll
+                m["time/update_s"] = t_upd
+                m["time/iteration_s"] = t_roll + t_upd
+                m["time/compile_s"] = sum(comp.values())
+                m["perf/env_steps_per_s"] = samples / max(t_roll + t_upd, 1e-9)
+                logger.log(it, env_steps_of(ts), m)
+            if (cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or it == cfg.iterations:
+                path = save_checkpoint(run_dir, ts, cfg, keep=cfg.keep_checkpoints)
+                print(f"saved {path}", file=stream, flush=True)
+    finally:
+        logger.close()
+    return ts
