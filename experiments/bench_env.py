@@ -32,7 +32,7 @@ def _time(fn, *args):
     return out, time.perf_counter() - t
 
 
-def bench(env, num_envs: int, steps: int) -> dict:
+def bench(env, num_envs: int, steps: int, fresh_reset: bool) -> dict:
     sampler = env.init_sampler()
     reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
     states, t_reset = _time(reset, jax.random.split(jax.random.PRNGKey(0), num_envs), sampler)
@@ -73,8 +73,11 @@ def bench(env, num_envs: int, steps: int) -> dict:
 
     _, t_phys_compile = _time(physics, states.data)
     _, t_phys = _time(physics, states.data)
-    _, t_env_compile = _time(rollout, states, jax.random.PRNGKey(1))
-    _, t_env = _time(rollout, states, jax.random.PRNGKey(2))
+    if fresh_reset:
+        _, t_env_compile = _time(rollout, states, jax.random.PRNGKey(1))
+        _, t_env = _time(rollout, states, jax.random.PRNGKey(2))
+    else:
+        t_env_compile = t_env = float("nan")
     _, t_pool_compile = _time(rollout_pool, states, jax.random.PRNGKey(1))
     _, t_pool = _time(rollout_pool, states, jax.random.PRNGKey(2))
     phys_rate = num_envs * steps / t_phys
@@ -83,7 +86,7 @@ def bench(env, num_envs: int, steps: int) -> dict:
     return dict(num_envs=num_envs, physics_sps=phys_rate, env_sps=env_rate, ratio=env_rate / phys_rate,
                 pool_sps=pool_rate, pool_ratio=pool_rate / phys_rate,
                 compile_reset_s=t_reset, compile_physics_s=t_phys_compile - t_phys,
-                compile_env_s=t_env_compile - t_env)
+                compile_env_s=t_pool_compile - t_pool)
 
 
 def main(argv=None) -> int:
@@ -91,6 +94,8 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
     p.add_argument("--steps", type=int, default=50, help="policy steps per timed scan")
     p.add_argument("--impl", default="jax", choices=["jax", "warp"], help="MJX backend")
+    p.add_argument("--fresh-reset", action="store_true",
+                   help="also time the env with a fresh reset computed inside every step")
     p.add_argument("--out", default=None, help="also write the table (Markdown) here")
     p.add_argument("--motions", nargs="+", default=list(DEFAULT_MOTIONS), help="command clips")
     p.add_argument("--getup-motions", nargs="+", default=list(DEFAULT_GETUP_MOTIONS), help="get-up clips")
@@ -107,7 +112,7 @@ def main(argv=None) -> int:
             "| compile reset s | compile physics s | compile env s |", "|---|---|---|---|---|---|---|---|---|"]
     print(head, flush=True)
     for n in args.num_envs:
-        r = bench(env, n, args.steps)
+        r = bench(env, n, args.steps, args.fresh_reset)
         rows.append(f"| {n} | {r['physics_sps']:,.0f} | {r['pool_sps']:,.0f} | {r['pool_ratio']:.2f} | "
                     f"{r['env_sps']:,.0f} | {r['ratio']:.2f} | "
                     f"{r['compile_reset_s']:.1f} | {r['compile_physics_s']:.1f} | {r['compile_env_s']:.1f} |")

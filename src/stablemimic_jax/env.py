@@ -468,11 +468,12 @@ class G1Env:
                   + rc.success_bonus * recovered.astype(jnp.float32))
         reward = jnp.where(nan, 0.0, reward)
 
-        # ---- gate target y_t (privileged; exposed in info only)
+        # ---- gate target y_t of this sample (obs_t was observed in the pre-step regime);
+        # privileged, exposed in info only.
+        gate_target = gate_target_of(state.regime, self._alpha(state), state.recovered_like)
         nxt = state.replace(data=data, regime=new_regime, cmd_frame=cmd_frame, get_frame=get_frame,
                             align_xy=new_align, steps=steps, err_steps=err_steps, trans_steps=trans_steps,
                             last_action=action, push_countdown=push_countdown)
-        gate_target = gate_target_of(new_regime, self._alpha(nxt), state.recovered_like)
 
         # ---- observation history
         frame_a, frame_c, crit = self._observe(nxt, k_obs)

@@ -382,7 +382,7 @@ class Trainer:
             value_coef=p.value_coef, value_clipped=p.value_clipped, gate_ce_coef=p.gate_ce_coef,
             consistency_coef=p.consistency_coef)
         self._vreset = jax.vmap(self.env.reset, in_axes=(0, None))
-        self._vstep = jax.vmap(self.env.step, in_axes=(0, 0, None))
+        self._vstep = jax.vmap(self.env.step, in_axes=(0, 0, None, 0))
         self._init = _Compiled(self._init_fn, (), "init")
         self.rollout = _Compiled(self._rollout_fn, (0,), "rollout")
         self.update = _Compiled(self._update_fn, (0,), "update")
@@ -426,13 +426,16 @@ class Trainer:
         return action, lp, mean, jnp.broadcast_to(log_std, mean.shape[:-1] + (1,)), value, w
 
     def _rollout_fn(self, ts: TrainingState):
-        rng, k_roll = jax.random.split(ts.rng)
+        rng, k_roll, k_pool = jax.random.split(ts.rng, 3)
         params, norm, sampler = ts.params, ts.normalizer, ts.sampler
+        # Reset pool: one fresh (sampler-drawn) reset per env for this rollout; an episode that
+        # ends takes its env's pool state, so no reset is recomputed inside every step.
+        pool = self._vreset(jax.random.split(k_pool, self.cfg.ppo.num_envs), sampler)
 
         def body(env_state, key):
             action, lp, mean, log_std, value, w = self._policy(params, norm, env_state.obs,
                                                                env_state.critic_obs, key)
-            nxt = self._vstep(env_state, action, sampler)
+            nxt = self._vstep(env_state, action, sampler, pool)
             info = nxt.info
             out = dict(obs=env_state.obs, critic_obs=env_state.critic_obs, actions=action, log_prob=lp,
                        mean=mean, log_std=log_std, values=value, rewards=nxt.reward, dones=nxt.done,
