@@ -73,6 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int)
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
                     help="config overrides, e.g. ppo.entropy_coef=0.005")
+    ap.add_argument("--max-minutes", type=float, metavar="M",
+                    help="stop after M minutes of wall time with a checkpoint (resume later)")
     ap.add_argument("--dry-run", action="store_true", help="build env and networks, print, exit")
     ap.add_argument("--no-tensorboard", action="store_true", help="skip the TensorBoard event files")
     return ap
@@ -152,7 +154,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         tag = cfg.preset + ("-smoke" if cfg.size == "smoke" else "")
         out = Path("runs") / f"{tag}-{time.strftime('%Y%m%d-%H%M%S')}"
     print(f"run folder: {out}")
-    T.train(cfg, out, resume=args.resume, trainer=trainer, tensorboard=not args.no_tensorboard)
+    T.train(cfg, out, resume=args.resume, trainer=trainer, tensorboard=not args.no_tensorboard,
+            max_minutes=args.max_minutes)
     return 0
 
 

@@ -717,8 +717,12 @@ def progress_line(iteration: int, total: int, m: dict[str, float]) -> str:
 
 # ====================================================================== loop
 def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLike | None = None,
-          trainer: Trainer | None = None, tensorboard: bool = True, stream=None) -> TrainingState:
-    """Run (or continue from ``resume``: a run folder or checkpoint dir) up to ``cfg.iterations``."""
+          trainer: Trainer | None = None, tensorboard: bool = True, stream=None,
+          max_minutes: float | None = None) -> TrainingState:
+    """Run (or continue from ``resume``: a run folder or checkpoint dir) up to ``cfg.iterations``.
+
+    ``max_minutes``: stop after the iteration that passes this wall time (from the start of the
+    call), save a checkpoint and return, so long runs go in chunks (``--resume`` continues)."""
     stream = stream or sys.stdout
     validate_config(cfg)
     trainer = trainer or Trainer(cfg)
@@ -765,9 +769,14 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
                 m["time/compile_s"] = sum(comp.values())
                 m["perf/env_steps_per_s"] = samples / max(t_roll + t_upd, 1e-9)
                 logger.log(it, env_steps_of(ts), m)
-            if (cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or it == cfg.iterations:
+            out_of_time = max_minutes is not None and time.perf_counter() - t0 > 60.0 * max_minutes
+            if (cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or it == cfg.iterations or out_of_time:
                 path = save_checkpoint(run_dir, ts, cfg, keep=cfg.keep_checkpoints)
                 print(f"saved {path}", file=stream, flush=True)
+            if out_of_time:
+                print(f"stopping after {max_minutes} min at iteration {it}; continue with --resume {run_dir}",
+                      file=stream, flush=True)
+                break
     finally:
         logger.close()
     return ts
