@@ -494,29 +494,11 @@ def write_csv(path: Path, frames: np.ndarray) -> None:
 
 
 def render_strip(path: Path, clips: dict[str, np.ndarray], kin: Kin, n: int = 8) -> None:
-    from PIL import Image
+    """One row of ``n`` evenly spaced 240x320 frames per clip (``stablemimic_jax.render.qpos_strip``)."""
+    from stablemimic_jax.render import qpos_from_csv, qpos_strip
 
-    W, H = 240, 320
-    r = mujoco.Renderer(kin.m, H, W)
-    opt = mujoco.MjvOption()
-    opt.geomgroup[:] = 1
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.distance, cam.elevation, cam.azimuth = 3.2, -12.0, 135.0
-    rows = []
-    for name, fr in clips.items():
-        idx = np.linspace(0, len(fr) - 1, n).round().astype(int)
-        tiles = []
-        for i in idx:
-            f = fr[i]
-            kin.fk(f[:3], np.r_[f[6], f[3:6]], f[7:])
-            mujoco.mj_forward(kin.m, kin.d)
-            cam.lookat[:] = [f[0], f[1], 0.55]
-            r.update_scene(kin.d, cam, scene_option=opt)
-            tiles.append(r.render())
-        rows.append(np.concatenate(tiles, axis=1))
-    Image.fromarray(np.concatenate(rows, axis=0)).save(path)
-    print(f"wrote {path}")
+    qpos_strip(path, [qpos_from_csv(fr) for fr in clips.values()], n=n, width=240, height=320, model=kin.m,
+               distance=3.2, elevation=-12.0, azimuth=135.0, lookat_z=0.55)
 
 
 def main() -> None:
