@@ -73,6 +73,13 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int)
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
                     help="config overrides, e.g. ppo.entropy_coef=0.005")
+    ap.add_argument("--devices", type=int, metavar="N",
+                    help="shard envs and minibatches over N devices (data parallel; default 1)")
+    ap.add_argument("--distributed", action="store_true",
+                    help="multi-host: call jax.distributed.initialize() first (then --devices counts all hosts)")
+    ap.add_argument("--coordinator", metavar="HOST:PORT", help="with --distributed (else JAX_COORDINATOR_ADDRESS)")
+    ap.add_argument("--num-processes", type=int, help="with --distributed: number of hosts/processes")
+    ap.add_argument("--process-id", type=int, help="with --distributed: this process's index")
     ap.add_argument("--max-minutes", type=float, metavar="M",
                     help="stop after M minutes of wall time with a checkpoint (resume later)")
     ap.add_argument("--dry-run", action="store_true", help="build env and networks, print, exit")
@@ -89,6 +96,8 @@ def build_config(args: argparse.Namespace) -> T.TrainConfig:
     fields: dict = {}
     if args.iterations is not None:
         fields["iterations"] = args.iterations
+    if args.devices is not None:
+        fields["devices"] = args.devices
     if args.resume is not None:
         fixed = [flag for flag, v in (("--num-envs", args.num_envs), ("--motions", args.motions),
                                        ("--getup-motions", args.getup_motions), ("--seed", args.seed))
@@ -121,6 +130,10 @@ def build_config(args: argparse.Namespace) -> T.TrainConfig:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.distributed:  # JAX's own multi-host runtime; must precede any other jax call
+        import jax
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
     try:
         cfg = build_config(args)
         t0 = time.perf_counter()

@@ -55,6 +55,7 @@ import numpy as np
 import optax
 from brax.training.acme import running_statistics
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stablemimic_jax import g1
 from stablemimic_jax import networks as N
@@ -145,6 +146,7 @@ class TrainConfig:
     motions: tuple[str, ...] = DEFAULT_MOTIONS
     getup_motions: tuple[str, ...] = DEFAULT_GETUP_MOTIONS
     clip_frames: int = 0
+    devices: int = 1                  # local devices the envs are sharded over (data parallel)
     keep_checkpoints: int = 5         # newest complete checkpoints kept (0: all); ~360 MB each at 4096 envs
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -191,6 +193,11 @@ def validate_config(cfg: TrainConfig) -> None:
     for name in ("num_envs", "rollout_steps", "epochs", "minibatches"):
         if getattr(p, name) < 1:
             errs.append(f"ppo.{name} must be >= 1, got {getattr(p, name)}")
+    if cfg.devices < 1:
+        errs.append(f"devices must be >= 1, got {cfg.devices}")
+    elif p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % (p.minibatches * cfg.devices):
+        errs.append(f"ppo.num_envs ({p.num_envs}) must be divisible by ppo.minibatches x devices "
+                    f"({p.minibatches} x {cfg.devices}): minibatches split the env axis on every device")
     if p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % p.minibatches:
         errs.append(f"ppo.num_envs ({p.num_envs}) must be divisible by ppo.minibatches ({p.minibatches}): "
                     "minibatches split the env axis")
@@ -371,6 +378,17 @@ class Trainer:
         from stablemimic_jax.env import G1Env  # heavy import (mujoco / mjx)
 
         self.cfg = cfg
+        # Data parallel: environments (and with them every minibatch) are split over a 1-D device
+        # mesh; params, optimizer, normalizer and sampler are replicated. The update is written
+        # for the global batch, so XLA's partitioner inserts the gradient all-reduce: a run on N
+        # devices computes the same update as one device with the same total batch.
+        if cfg.devices > 1:
+            devs = jax.devices()
+            if len(devs) < cfg.devices:
+                raise ValueError(f"--devices {cfg.devices} asked for, but jax sees {len(devs)} device(s): {devs}")
+            self.mesh = Mesh(np.array(devs[:cfg.devices]), ("envs",))
+        else:
+            self.mesh = None
         if command is None or getup is None:
             command, getup = load_libraries(cfg)
         self.env = G1Env(command, getup, cfg.env)
@@ -388,6 +406,17 @@ class Trainer:
         self.update = _Compiled(self._update_fn, (0,), "update")
         self.train_step = _Compiled(self._train_step_fn, (0,), "train_step")
 
+    # ------------------------------------------------------------------ sharding
+    def _shard(self, tree, axis: int):
+        """Constrain every leaf with more than `axis` dims to be split along `axis` over devices."""
+        if self.mesh is None:
+            return tree
+
+        def one(x):
+            spec = PartitionSpec(*([None] * axis), "envs") if x.ndim > axis else PartitionSpec()
+            return jax.lax.with_sharding_constraint(x, NamedSharding(self.mesh, spec))
+        return jax.tree.map(one, tree)
+
     # ------------------------------------------------------------------ init
     def init_params(self, seed: int | None = None):
         """Network params only (no env compile): for summaries and dry runs."""
@@ -399,7 +428,7 @@ class Trainer:
         params = self.networks.init(k_net)
         opt_state = self.optimizer.init(params)
         sampler = self.env.init_sampler()
-        env_state = self._vreset(jax.random.split(k_env, self.cfg.ppo.num_envs), sampler)
+        env_state = self._shard(self._vreset(jax.random.split(k_env, self.cfg.ppo.num_envs), sampler), 0)
         # Identity statistics until the first update (seeding them from the reset observations
         # would give the all-zero last-action dims a 0.01 std and blow them up 100x in iteration 1).
         norm = N.init_normalizer_params(std_eps=self.cfg.ppo.normalizer_std_eps)
@@ -430,12 +459,12 @@ class Trainer:
         params, norm, sampler = ts.params, ts.normalizer, ts.sampler
         # Reset pool: one fresh (sampler-drawn) reset per env for this rollout; an episode that
         # ends takes its env's pool state, so no reset is recomputed inside every step.
-        pool = self._vreset(jax.random.split(k_pool, self.cfg.ppo.num_envs), sampler)
+        pool = self._shard(self._vreset(jax.random.split(k_pool, self.cfg.ppo.num_envs), sampler), 0)
 
         def body(env_state, key):
             action, lp, mean, log_std, value, w = self._policy(params, norm, env_state.obs,
                                                                env_state.critic_obs, key)
-            nxt = self._vstep(env_state, action, sampler, pool)
+            nxt = self._shard(self._vstep(env_state, action, sampler, pool), 0)
             info = nxt.info
             out = dict(obs=env_state.obs, critic_obs=env_state.critic_obs, actions=action, log_prob=lp,
                        mean=mean, log_std=log_std, values=value, rewards=nxt.reward, dones=nxt.done,
@@ -469,7 +498,7 @@ class Trainer:
 
         def minibatch(carry, idx):
             params, opt_state = carry
-            mb = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), batch)
+            mb = self._shard(jax.tree.map(lambda x: jnp.take(x, idx, axis=1), batch), 1)
             (_, m), grads = grad_fn(params, self.networks, norm, mb, self.loss_config)
             lr = opt_state.hyperparams["learning_rate"]
             if p.schedule == "adaptive":  # rsl_rl: KL of this minibatch sets the lr of this step
@@ -481,6 +510,7 @@ class Trainer:
             return (params, opt_state), m
 
         def epoch(carry, key):
+            # A global permutation, the same for any device count (gathers cross devices).
             idx = jax.random.permutation(key, B).reshape(M, B // M)
             return jax.lax.scan(minibatch, carry, idx)
 
@@ -768,6 +798,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
                 m["time/iteration_s"] = t_roll + t_upd
                 m["time/compile_s"] = sum(comp.values())
                 m["perf/env_steps_per_s"] = samples / max(t_roll + t_upd, 1e-9)
+                m["perf/env_steps_per_s_per_device"] = m["perf/env_steps_per_s"] / cfg.devices
                 logger.log(it, env_steps_of(ts), m)
             out_of_time = max_minutes is not None and time.perf_counter() - t0 > 60.0 * max_minutes
             if (cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or it == cfg.iterations or out_of_time:
