@@ -12,7 +12,6 @@ designed for MJX (see robots/g1/README.md).
 
 from __future__ import annotations
 
-import math
 import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -20,39 +19,12 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parents[1]
 
 
-def _reflected(rotor, gear):
-    return rotor[0] * (gear[1] * gear[2]) ** 2 + rotor[1] * gear[2] ** 2 + rotor[2]
-
-
-ARM_5020 = _reflected((0.139e-4, 0.017e-4, 0.169e-4), (1, 1 + 46 / 18, 1 + 56 / 16))
-ARM_7520_14 = _reflected((0.489e-4, 0.098e-4, 0.533e-4), (1, 4.5, 1 + 48 / 22))
-ARM_7520_22 = _reflected((0.489e-4, 0.109e-4, 0.738e-4), (1, 4.5, 5))
-ARM_4010 = _reflected((0.068e-4, 0.0, 0.0), (1, 5, 5))
-W = 10 * 2.0 * 3.1415926535
-ZETA = 2.0
+# Actuation constants live in one place, the package's G1 constants module.
+sys.path.insert(0, str(HERE.parents[1] / "src"))
+from stablemimic_jax.g1 import ARMATURE, DAMPING_RATIO as ZETA, EFFORT, NATURAL_FREQ as W, motor_class  # noqa: E402
 
 # (armature, effort limit) per motor class; waist pitch/roll and ankles: 2 x 5020 linkage.
-MOTOR = {
-    "5020": (ARM_5020, 25.0),
-    "7520_14": (ARM_7520_14, 88.0),
-    "7520_22": (ARM_7520_22, 139.0),
-    "4010": (ARM_4010, 5.0),
-    "2x5020": (2 * ARM_5020, 50.0),
-}
-
-
-def motor_class(joint: str) -> str:
-    if any(k in joint for k in ("elbow", "shoulder_pitch", "shoulder_roll", "shoulder_yaw", "wrist_roll")):
-        return "5020"
-    if "hip_pitch" in joint or "hip_yaw" in joint or joint == "waist_yaw_joint":
-        return "7520_14"
-    if "hip_roll" in joint or "knee" in joint:
-        return "7520_22"
-    if "wrist_pitch" in joint or "wrist_yaw" in joint:
-        return "4010"
-    if joint in ("waist_pitch_joint", "waist_roll_joint") or "ankle" in joint:
-        return "2x5020"
-    raise KeyError(joint)
+MOTOR = {k: (ARMATURE[k], EFFORT[k]) for k in ARMATURE}
 
 
 # Our primitive collision set: body -> list of (name, attributes).
