@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.training.acme import running_statistics
@@ -217,3 +218,33 @@ def test_resume_equals_straight_run(tiny, tmp_path):
     assert cli.build_config(args) == dataclasses.replace(cfg, iterations=6)
     with pytest.raises(ValueError, match="cannot change when resuming"):
         cli.build_config(cli._parser().parse_args(["--resume", str(run), "--num-envs", "8"]))
+
+
+def test_checkpoint_to_deployable_policy_and_onnx(tiny, tmp_path):
+    """A run folder -> (kind, params, normalizer) without building an env -> ONNX that matches."""
+    pytest.importorskip("onnxruntime")
+    import onnxruntime as ort
+
+    from experiments import export as export_cli
+
+    cfg, tr = tiny
+    run = tmp_path / "run"
+    ts = T.train(dataclasses.replace(cfg, iterations=1), run, trainer=tr, tensorboard=False)
+    kind, params, norm, tau = T.load_checkpoint_params(run)
+    assert (kind, tau) == ("moe", cfg.ppo.gate_tau)
+    for x, y in zip(jax.tree.leaves(_host(ts.params)), jax.tree.leaves(_host(params))):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(jax.tree.leaves(_host(ts.normalizer)), jax.tree.leaves(_host(norm))):
+        np.testing.assert_array_equal(x, y)
+    assert np.any(np.asarray(norm["actor"].mean) != 0.0)  # the trained statistics, not a fresh init
+
+    onnx_path = tmp_path / "policy.onnx"
+    assert export_cli.main([str(run), "--out", str(onnx_path)]) == 0
+    obs = np.random.default_rng(0).normal(size=(5, 4, 221)).astype(np.float32)
+    obs[:, :, 64:128] = 0.0  # the get-up slots are always zero (their trained std is the 0.01 floor)
+    obs = obs.reshape(5, 884)
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    mean_onnx, gate_onnx = sess.run(["action_mean", "gate_weights"], {"obs": obs})
+    mean, _, aux = tr.networks.actor_apply(params, running_statistics.normalize(jnp.asarray(obs), norm["actor"]))
+    np.testing.assert_allclose(mean_onnx, np.asarray(mean), rtol=1e-5, atol=1e-5)  # float32 parity
+    np.testing.assert_allclose(gate_onnx, np.asarray(aux["gate_weights"]), atol=1e-5)

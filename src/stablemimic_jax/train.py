@@ -687,6 +687,36 @@ def restore_checkpoint(path: str | os.PathLike, target: TrainingState) -> Traini
     return _strong(jax.tree.unflatten(treedef, out))
 
 
+def load_checkpoint_params(path: str | os.PathLike):
+    """The deployable part of a checkpoint, without building the env: ``(actor kind, params,
+    normalizer params, gate tau)``. Used by export and evaluation (``evaluation.load_policy``)."""
+    import orbax.checkpoint as ocp
+
+    ck = resolve_checkpoint(path).resolve()
+    meta = json.loads(ck.with_suffix(".json").read_text())
+    cfg = config_from_dict(meta["config"])
+    saved = {p: i for i, p in enumerate(meta["leaf_paths"])}
+    nets = N.make_networks(cfg.actor, gate_tau=cfg.ppo.gate_tau, init_std=cfg.ppo.init_std)
+    want = {"params": jax.eval_shape(nets.init, jax.random.PRNGKey(0)),
+            "normalizer": jax.eval_shape(lambda: N.init_normalizer_params(std_eps=cfg.ppo.normalizer_std_eps))}
+    ckptr = ocp.StandardCheckpointer()
+    arrays = ckptr.restore(ck)  # the flat {"leaf_<i>": array} item
+    ckptr.close()
+    out = {}
+    for field_name, tree in want.items():
+        flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        leaves = []
+        for kp, x in flat:
+            key = f".{field_name}{jax.tree_util.keystr(kp)}"
+            if key not in saved:
+                raise ValueError(f"{ck}: checkpoint has no {key} (saved by another version of the trainer?)")
+            i = saved[key]
+            leaf = arrays.get(f"leaf_{i:05d}")
+            leaves.append(jnp.zeros(x.shape, x.dtype) if leaf is None else jnp.asarray(leaf, x.dtype))
+        out[field_name] = jax.tree.unflatten(treedef, leaves)
+    return cfg.actor, out["params"], out["normalizer"], cfg.ppo.gate_tau
+
+
 # ====================================================================== logging
 class RunLogger:
     """Plain-text progress lines, TensorBoard scalars and metrics.csv (appended on resume)."""
