@@ -12,7 +12,7 @@ from stablemimic_jax import math as M
 from stablemimic_jax.config import KernelConfig, ResetConfig, RewardConfig
 from stablemimic_jax.env import (
     COMMAND_DIM, CRITIC_DIM, FRAME_DIM, GETUP_DIM, KERNEL_TERMS, RECOVERY, TRACKING, TRANSITION,
-    gate_target_of, kernel_errors, kernel_from_errors, task_reward, tracking_kernel)
+    gate_target_of, kernel_errors, kernel_from_errors, pose_similarity, task_reward, tracking_kernel)
 from stablemimic_jax.networks import gate_obs_from_actor_obs
 from stablemimic_jax.sampler import BinTable, bin_probabilities, sample_frame, update_failures
 
@@ -75,6 +75,20 @@ def test_recovery_kernel_invariant_to_horizontal_translation():
     # and the recovery kernel still sees a height change.
     lifted = dict(ref, pos=ref["pos"] + jnp.array([0.0, 0.0, 0.2]))
     assert _normalized(lifted, ref, True) < 0.97
+
+
+def test_pose_similarity_sees_a_motionless_robot_off_the_reference():
+    """Robot and reference both still but in different poses: the full kernel keeps the two
+    velocity families (0.4 of the weight), the pose similarity used for the recovery target error
+    and the terminal similarity does not."""
+    ref = _pose(3)
+    still = lambda p: dict(p, lin_vel=jnp.zeros((14, 3)), ang_vel=jnp.zeros((14, 3)))
+    lying = dict(_pose(4), pos=_pose(4)["pos"].at[:, 2].set(0.1))
+    k, terms = tracking_kernel(still(lying), still(ref), KC, ANCHOR, True)
+    assert float(k) / KC.total_weight >= 0.4
+    assert float(pose_similarity(terms, KC)) < 0.25
+    _, same = tracking_kernel(ref, ref, KC, ANCHOR, True)
+    assert float(pose_similarity(same, KC)) == pytest.approx(1.0, abs=1e-5)
 
 
 def test_kernel_errors_zero_for_identical_pose():
@@ -193,6 +207,9 @@ def test_random_steps_stay_finite_and_do_not_recompile(env_batch):
         key, k = jax.random.split(key)
         s = env_batch.step(s, jax.random.normal(k, (BATCH, 29)), env_batch.sampler)
         seen.update(np.asarray(s.info["regime"]).tolist())
+        # the pre-reset critic obs (time-out bootstrap) is the state's own obs unless it was reset
+        live = np.asarray(s.done) == 0
+        np.testing.assert_array_equal(np.asarray(s.info["final_critic_obs"])[live], np.asarray(s.critic_obs)[live])
         assert np.all(np.isfinite(np.asarray(s.obs))) and np.all(np.isfinite(np.asarray(s.critic_obs)))
         assert np.all(np.isfinite(np.asarray(s.reward)))
     assert env_batch.step._cache_size() == 1  # the second and later calls reuse one compile

@@ -80,8 +80,8 @@ class RegimeConfig:
 
     episode_seconds: float = 20.0
     recovery_timeout_s: float = 2.0      # target error persisting this long terminates
-    recovery_error_similarity: float = 0.25  # normalized K_get below this counts as target error
-    terminal_similarity: float = 0.75    # normalized similarity to the get-up's last frame
+    recovery_error_similarity: float = 0.25  # pose similarity to the get-up ref below this = target error
+    terminal_similarity: float = 0.75    # pose similarity to the get-up's last frame that ends recovery
     transition_seconds: float = 1.5
     recovered_like_height: float = 0.8   # base height >= 0.8 x command height keeps (1, 0)
     # BeyondMimic tracking terminations.

@@ -207,7 +207,9 @@ class G1Env:
         if not self.cfg.randomization.enabled:
             return self.mjx_model
         m = self.mjx_model
-        fr = m.geom_friction.at[self.robot_geoms, 0].set(rand.friction)
+        # A contact uses the larger friction of its two geoms: set the floor's too, so the sampled
+        # coefficient is the one every robot-floor contact sees.
+        fr = m.geom_friction.at[:, 0].set(rand.friction)
         gain = m.actuator_gainprm.at[:, 0].multiply(rand.kp_scale)
         bias = m.actuator_biasprm.at[:, 1].multiply(rand.kp_scale).at[:, 2].multiply(rand.kd_scale)
         ipos = m.body_ipos.at[self.torso_body].add(rand.torso_com)
@@ -419,10 +421,12 @@ class G1Env:
         get_last = self._get_ref(state.get_clip, get_len - 1)
         kc = cfg.rewards.kernel
         k_cmd, cmd_terms = tracking_kernel(view, cmd, kc, self.anchor_key, height_only=False)
-        k_get, _ = tracking_kernel(view, get, kc, self.anchor_key, height_only=True)
-        k_term, _ = tracking_kernel(view, get_last, kc, self.anchor_key, height_only=True)
-        s_get = k_get / kc.total_weight
-        s_term = k_term / kc.total_weight
+        k_get, get_terms = tracking_kernel(view, get, kc, self.anchor_key, height_only=True)
+        _, term_terms = tracking_kernel(view, get_last, kc, self.anchor_key, height_only=True)
+        # Target error and terminal similarity judge the pose only: with both robot and reference
+        # still, the velocity families alone would score 0.4 and hide a robot lying motionless.
+        s_get = pose_similarity(get_terms, kc)
+        s_term = pose_similarity(term_terms, kc)
 
         # ---- regime switches
         regime = state.regime
@@ -489,10 +493,13 @@ class G1Env:
             gate_target=gate_target, regime=state.regime, is_transition=(state.regime == TRANSITION),
             recovered=recovered, recovery_failed=recovery_failed, tracking_failed=tracking_failed,
             failed=failed, timeout=truncation, episode_length=steps, episode_return=ep_return,
-            start_library=state.start_library, start_bin=state.start_bin)
+            start_library=state.start_library, start_bin=state.start_bin,
+            # the successor's critic obs before any auto-reset: a time-out bootstraps from it
+            final_critic_obs=nxt.critic_obs)
 
         # ---- auto-reset: one lax.scan rollout never leaves jit
-        fresh = self.reset(k_reset, sampler) if reset_state is None else reset_state
+        # (A pooled reset gets this step's key, so reusing a pool entry does not replay its noise.)
+        fresh = self.reset(k_reset, sampler) if reset_state is None else reset_state.replace(rng=k_reset)
         nxt = nxt.replace(rng=rng, reward=reward, done=done.astype(jnp.float32),
                           truncation=truncation.astype(jnp.float32), ep_return=ep_return, info=info)
         out = jax.tree.map(lambda r, s: jnp.where(done, r, s), fresh.replace(info=info), nxt)
@@ -511,7 +518,8 @@ class G1Env:
         return dict(reward_task=f, k_cmd=f, k_get=f, s_term=f, r_action_rate=f, r_joint_limit=f,
                     r_self_collision=f, r_power=f, **terms, gate_target=jnp.array([1.0, 0.0]), regime=i,
                     is_transition=b, recovered=b, recovery_failed=b, tracking_failed=b, failed=b, timeout=b,
-                    episode_length=i, episode_return=f, start_library=i, start_bin=i)
+                    episode_length=i, episode_return=f, start_library=i, start_bin=i,
+                    final_critic_obs=jnp.zeros(CRITIC_DIM))
 
 
 # ====================================================================== shared pure functions
@@ -581,6 +589,15 @@ def kernel_from_errors(err: dict, kc: KernelConfig):
     terms = {n: jnp.exp(-err[n] / getattr(kc, f"sigma_{n}") ** 2) for n in KERNEL_TERMS}
     k = sum(getattr(kc, f"w_{n}") * terms[n] for n in KERNEL_TERMS)
     return k, terms
+
+
+POSE_TERMS = ("root_pos", "root_ori", "body_pos", "body_ori")
+
+
+def pose_similarity(terms: dict, kc: KernelConfig):
+    """Weighted mean of the four pose families' kernel terms, in [0, 1] (velocities left out)."""
+    total = sum(getattr(kc, f"w_{n}") for n in POSE_TERMS)
+    return sum(getattr(kc, f"w_{n}") * terms[n] for n in POSE_TERMS) / total
 
 
 def tracking_kernel(view: dict, ref: dict, kc: KernelConfig, anchor: int, height_only: bool):

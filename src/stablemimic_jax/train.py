@@ -7,8 +7,8 @@ Data flow of one iteration (``train_step = update . rollout``):
                 Gaussian (mean, log_std) -> sampled action, critic -> value; store obs, critic obs,
                 action, log-prob, mean, log-std, value, reward, done, truncation and the privileged
                 gate target / regime / transition flags of the step. Bootstrap value V(s_T).
-  update(ts, traj):  GAE (failures cut, time-outs bootstrapped with the value of the obs of that
-                step: rsl_rl's ``truncation_values = values``) -> ``epochs`` x ``minibatches``
+  update(ts, traj):  GAE (failures cut, time-outs bootstrapped with the critic's value of the
+                final pre-reset observation, valued during the rollout) -> ``epochs`` x ``minibatches``
                 (nested lax.scan; minibatches split the ENV axis, env indices reshuffled every
                 epoch, whole time sequences kept) of ``ppo_loss`` with
                 adam + global grad-norm clip, the learning rate adapted from each minibatch's
@@ -303,6 +303,7 @@ class Transition(NamedTuple):
     mean: jax.Array
     log_std: jax.Array        # (T, B, 1)
     values: jax.Array
+    truncation_values: jax.Array  # V(final pre-reset critic obs) of each step (time-out bootstrap)
     rewards: jax.Array
     dones: jax.Array
     truncations: jax.Array
@@ -466,8 +467,11 @@ class Trainer:
                                                                env_state.critic_obs, key)
             nxt = self._shard(self._vstep(env_state, action, sampler, pool), 0)
             info = nxt.info
+            final_value = self.networks.critic_apply(
+                params, running_statistics.normalize(info["final_critic_obs"], norm["critic"]))
             out = dict(obs=env_state.obs, critic_obs=env_state.critic_obs, actions=action, log_prob=lp,
-                       mean=mean, log_std=log_std, values=value, rewards=nxt.reward, dones=nxt.done,
+                       mean=mean, log_std=log_std, values=value, truncation_values=final_value,
+                       rewards=nxt.reward, dones=nxt.done,
                        truncations=nxt.truncation, gate_target=info["gate_target"], regime=info["regime"],
                        is_transition=info["is_transition"], motion_weight=w,
                        info={k: info[k] for k in _INFO_KEYS})
@@ -487,7 +491,7 @@ class Trainer:
         rng, k_epochs = jax.random.split(ts.rng)
         terminal = traj.dones * (1.0 - traj.truncations)
         advantages, targets = gae(traj.rewards, traj.values, traj.bootstrap_value, terminal, traj.truncations,
-                                  traj.values, p.gamma, p.lam)
+                                  traj.truncation_values, p.gamma, p.lam)
         new_norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs)
         norm = new_norm if p.normalize_before_update else ts.normalizer
         batch = PPOBatch(actor_obs=traj.obs, critic_obs=traj.critic_obs, actions=traj.actions,
