@@ -145,6 +145,31 @@ def test_sampler_probabilities_sum_to_one_and_move_toward_failures():
 
 
 # ------------------------------------------------------------------ the compiled env
+def test_randomized_model_carries_the_sampled_physics(env_batch):
+    env = env_batch.env
+    rand = env._sample_randomization(jax.random.PRNGKey(4))
+    m = env.model_for(rand)
+    # every contact (robot geom vs floor uses the larger friction) sees the sampled coefficient
+    np.testing.assert_allclose(m.geom_friction[:, 0], float(rand.friction))
+    np.testing.assert_allclose(m.actuator_gainprm[:, 0], env.mjx_model.actuator_gainprm[:, 0] * rand.kp_scale, rtol=1e-6)
+    np.testing.assert_allclose(-m.actuator_biasprm[:, 2], -env.mjx_model.actuator_biasprm[:, 2] * rand.kd_scale, rtol=1e-6)
+    np.testing.assert_allclose(m.body_mass, env.mjx_model.body_mass * rand.mass_scale, rtol=1e-6)
+    assert float(jnp.max(jnp.abs(m.body_ipos[env.torso_body] - env.mjx_model.body_ipos[env.torso_body]))) > 0
+    lo, hi = env.cfg.randomization.friction
+    assert lo <= float(rand.friction) <= hi
+
+
+def test_recovery_reset_places_the_command_at_the_robot_anchor(env_batch, libraries):
+    s0 = env_batch.state0
+    cmd, _ = libraries
+    env = env_batch.env
+    rec = np.flatnonzero(np.asarray(s0.regime) == RECOVERY)
+    assert rec.size > 0
+    for i in rec:
+        s = jax.tree.map(lambda x: x[i], s0)
+        ref = env._cmd_ref(s.cmd_clip, s.cmd_frame, s.align_xy)
+        np.testing.assert_allclose(ref["pos"][ANCHOR, :2], s.data.xpos[env.torso_body, :2], atol=1e-5)
+
 def test_observation_sizes(env_batch):
     s = env_batch.state0
     assert s.obs.shape == (BATCH, 884)

@@ -289,8 +289,10 @@ class G1Env:
         data = self._data0.replace(qpos=qpos, qvel=qvel)
         data = self._lift_above_floor(model, data)
         data = data.replace(ctrl=qpos[7:])
-        # Recovery resets: the live command is placed at the robot (horizontally).
-        align = jnp.where(is_recovery, data.qpos[:2] - cmd_raw["pos"][0, :2], jnp.zeros(2))
+        # Recovery resets: the live command is placed at the robot (anchor xy, as the transition
+        # re-alignment does).
+        anchor_xy = data.xpos[self.torso_body, :2]
+        align = jnp.where(is_recovery, anchor_xy - cmd_raw["pos"][self.anchor_key, :2], jnp.zeros(2))
         recovered_like = is_recovery & (data.qpos[2] >= cfg.regime.recovered_like_height * cmd_raw["pos"][0, 2])
         regime = jnp.where(is_recovery, RECOVERY, TRACKING).astype(jnp.int32)
         push = self._push_countdown(ks[5])
