@@ -65,6 +65,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -601,6 +602,11 @@ class Runner:
         onset = int(round(onset_s / DT))
         steps = onset + int(round(horizon_s / DT))
         start = min(int(trial["start_frame"]), max(0, ref.length - 1 - steps))
+        if ref.length - 1 - start < steps:
+            warnings.warn(f"command clip {ref.name!r} ({ref.length} frames) is shorter than a recovery trial "
+                          f"({steps} frames): the live command holds its last frame for the final "
+                          f"{(steps - (ref.length - 1 - start)) * DT:.1f} s (use the LAFAN1 dance subset, "
+                          "--motions dance, for the matched protocol)", stacklevel=2)
         push = Push(onset, int(round(PUSH_DURATION_S / DT)), tuple(trial["direction_heading_frame"]),
                     float(trial["magnitude_n"]))
         if command not in ("live", "held"):
@@ -652,7 +658,8 @@ def analyze_recovery(rec: Mapping[str, np.ndarray], ref: Reference, push: Push) 
     idx = np.flatnonzero(fall)
     fell = bool(len(idx))
     fall_frame = int(idx[0]) if fell else None
-    after = fall_frame + 1 if fell else push.step + push.steps
+    # Recovery counts only once the push is over (a fall before it cannot "recover" pre-push).
+    after = max(fall_frame + 1, push.step + push.steps) if fell else push.step + push.steps
     rec_frame = first_run(ok, win, after)
     out: dict[str, Any] = {
         "fell": fell, "fell_before_push": bool(fell and fall_frame < push.step),

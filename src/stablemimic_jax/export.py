@@ -210,13 +210,14 @@ def policy_metadata(kind: str, gate_tau: float = 1.0, onnx_file: str | None = No
 
 def export(params: Mapping[str, Any], normalizer: Any, out: str | os.PathLike, gate_tau: float = 1.0,
            kind: str | None = None) -> tuple[Path, Path]:
-    """Write ``out`` (.onnx) and ``policy.json`` next to it; returns both paths."""
+    """Write ``out`` (.onnx) and its metadata JSON next to it (``policy.onnx`` -> ``policy.json``);
+    returns both paths."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model = build_onnx(params, normalizer, gate_tau, kind)
     kind = model.graph.name.split("_")[1]
     onnx.save(model, str(out))
-    meta = out.with_name("policy.json")
+    meta = out.with_suffix(".json")  # policy.onnx -> policy.json
     meta.write_text(json.dumps(policy_metadata(kind, gate_tau, out.name), indent=2) + "\n")
     return out, meta
 

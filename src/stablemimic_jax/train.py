@@ -716,7 +716,10 @@ def load_checkpoint_params(path: str | os.PathLike):
                 raise ValueError(f"{ck}: checkpoint has no {key} (saved by another version of the trainer?)")
             i = saved[key]
             leaf = arrays.get(f"leaf_{i:05d}")
-            leaves.append(jnp.zeros(x.shape, x.dtype) if leaf is None else jnp.asarray(leaf, x.dtype))
+            if leaf is None or tuple(leaf.shape) != tuple(x.shape):
+                raise ValueError(f"{ck}: {key} is missing or has shape "
+                                 f"{None if leaf is None else tuple(leaf.shape)}, expected {tuple(x.shape)}")
+            leaves.append(jnp.asarray(leaf, x.dtype))
         out[field_name] = jax.tree.unflatten(treedef, leaves)
     return cfg.actor, out["params"], out["normalizer"], cfg.ppo.gate_tau
 
