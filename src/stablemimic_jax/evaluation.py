@@ -484,12 +484,14 @@ class Runner:
         mujoco.mj_comPos(self.model, self.data)
         mujoco.mj_comVel(self.model, self.data)
 
-    def frame(self, ref: Reference, cmd_frame: int, last_action: np.ndarray):
-        """(221 observation frame, key-body world linear velocities (14, 3)) of the current state."""
+    def frame(self, ref: Reference, cmd_frame: int, last_action: np.ndarray, held: bool = False):
+        """(221 observation frame, key-body world linear velocities (14, 3)) of the current state.
+        ``held``: the command is a frozen pose, so its joint velocities are zero."""
         d = self.data
         f32 = lambda a: np.asarray(a, np.float32)
+        ref_vel = np.zeros_like(ref.joint_vel[cmd_frame]) if held else ref.joint_vel[cmd_frame]
         fr, lin = self._frame_fn(f32(d.qpos), f32(d.qvel), f32(d.xpos), f32(d.xquat), f32(d.cvel),
-                                 f32(d.subtree_com), ref.joint_pos[cmd_frame], ref.joint_vel[cmd_frame],
+                                 f32(d.subtree_com), ref.joint_pos[cmd_frame], ref_vel,
                                  ref.key_quat[cmd_frame], f32(last_action))
         return np.asarray(fr), np.asarray(lin)
 
@@ -502,7 +504,8 @@ class Runner:
         (14, 3), ``key_lin_vel`` (14, 3), ``root_pos``, ``root_quat``, ``joint_pos``,
         ``joint_vel``, ``cmd_frame``; per step (``steps``, entry ``k`` produced frame ``k+1``):
         ``action``, ``target``, ``gate``; per physics substep: ``tau``, ``qdot`` (before the
-        substep). ``hold_from``: from that frame on the command is frozen.
+        substep). ``hold_from``: from that frame on the command is frozen (a still pose: its joint
+        velocities read zero).
         """
         m, d = self.model, self.data
         T = ref.length
@@ -554,7 +557,7 @@ class Runner:
             if hold_from is not None:
                 nxt = start + min(k + 1, hold_from)
             cmd = min(nxt, T - 1)
-            fr, lin = self.frame(ref, cmd, a)
+            fr, lin = self.frame(ref, cmd, a, held=hold_from is not None and k + 1 >= hold_from)
             hist = np.concatenate([hist[1:], fr[None]])
             rec["action"][k] = a
             rec["target"][k] = target
