@@ -160,7 +160,8 @@ def test_one_iteration_is_on_policy_changes_params_and_stays_finite(tiny):
     assert all(changed), "every parameter array should move after one adam step"
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(ts.params))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(ts.normalizer))
-    nan_ok = {"episode/length", "episode/return"} | {f"gate/motion_weight_{n}" for n in T.REGIME_NAMES}
+    nan_ok = {"episode/length", "episode/return"} | {f"gate/motion_weight_{n}" for n in T.REGIME_NAMES} | {
+        "gate/motion_weight_target_recovery", "gate/motion_weight_target_motion"}  # NaN: no such sample
     for k, v in m.items():
         assert np.isfinite(v) or k in nan_ok, (k, v)
     assert abs(sum(m[f"regime/frac_{n}"] for n in T.REGIME_NAMES) - 1.0) < 1e-6

@@ -563,6 +563,11 @@ class Trainer:
             m[f"regime/frac_{name}"] = jnp.mean(in_k.astype(jnp.float32))
             if self.cfg.actor == "moe":
                 m[f"gate/motion_weight_{name}"] = _masked_mean(traj.motion_weight, in_k)
+        if self.cfg.actor == "moe":
+            # By gate target instead of regime: recovered-like recovery resets carry target (1, 0),
+            # so the recovery-regime mean mixes both targets.
+            m["gate/motion_weight_target_recovery"] = _masked_mean(traj.motion_weight, traj.gate_target[..., 1] > 0.5)
+            m["gate/motion_weight_target_motion"] = _masked_mean(traj.motion_weight, traj.gate_target[..., 0] > 0.5)
         for k in ("loss", "surrogate", "value", "entropy", "gate_ce", "gate_consistency", "expert_alignment"):
             m[f"loss/{k}"] = jnp.mean(lm[k])
         m["ppo/approx_kl"] = jnp.mean(lm["approx_kl"])
