@@ -129,13 +129,9 @@ class G1Env:
         self.joint_hi = jnp.asarray(jr[:, 1], jnp.float32)
         self.soft_lo = jnp.asarray(mid - soft * half, jnp.float32)
         self.soft_hi = jnp.asarray(mid + soft * half, jnp.float32)
-        floor = m.geom("floor").id
-        self.floor_geom = floor
-        robot_geoms = np.array([g for g in range(m.ngeom) if g != floor])
-        assert len(robot_geoms) == CRITIC_LAYOUT[2][1], "critic layout expects 17 robot geoms"
-        self.robot_geoms = robot_geoms
-        self.geom_type = np.asarray(m.geom_type[robot_geoms])
-        self.geom_size = jnp.asarray(m.geom_size[robot_geoms], jnp.float32)
+        self.floor_geom = m.geom("floor").id
+        self.robot_geoms, self.geom_radius, self.geom_half = robot_geom_extent(m)
+        assert len(self.robot_geoms) == CRITIC_LAYOUT[2][1], "critic layout expects 17 robot geoms"
         self.torso_body = m.body(g1.ANCHOR_BODY).id
         rr = config.reset
         fpb = max(1, int(round(rr.bin_seconds * command.fps)))
@@ -254,12 +250,8 @@ class G1Env:
 
     def _geom_lowest_z(self, data):
         """Lowest world z of each robot collision geom (spheres and capsules)."""
-        pos = data.geom_xpos[self.robot_geoms]
-        zaxis_z = data.geom_xmat[self.robot_geoms][:, 2, 2]
-        r = self.geom_size[:, 0]
-        half = jnp.where(jnp.asarray(self.geom_type) == int(mujoco.mjtGeom.mjGEOM_CAPSULE),
-                         self.geom_size[:, 1], 0.0)
-        return pos[:, 2] - r - half * jnp.abs(zaxis_z)
+        return lowest_geom_z(data.geom_xpos[self.robot_geoms, 2], data.geom_xmat[self.robot_geoms][:, 2, 2],
+                             self.geom_radius, self.geom_half)
 
     def reset(self, rng, sampler: SamplerState | None = None) -> State:
         """Half tracking resets on the dance command, half recovery resets on a get-up clip."""
@@ -372,9 +364,12 @@ class G1Env:
         return jnp.concatenate([base_lin, view["root_pos"][2:3], cmd_pos, get_pos, onehot, alpha, err,
                                 get_phase, cmd_phase]).astype(jnp.float32)
 
+    def _transition_alpha(self, trans_steps):
+        """alpha_t of the transition: 0 -> 1 linearly over `transition_seconds`."""
+        return jnp.clip(trans_steps * self.dt / self.cfg.regime.transition_seconds, 0.0, 1.0)
+
     def _alpha(self, state: State):
-        a = state.trans_steps * self.dt / self.cfg.regime.transition_seconds
-        return jnp.where(state.regime == TRANSITION, jnp.clip(a, 0.0, 1.0),
+        return jnp.where(state.regime == TRANSITION, self._transition_alpha(state.trans_steps),
                          jnp.where(state.regime == TRACKING, 1.0, 0.0))
 
     # ------------------------------------------------------------------ step
@@ -462,8 +457,7 @@ class G1Env:
 
         # ---- reward of the active regime (pre-switch regime: the action was taken in it)
         rc = cfg.rewards
-        alpha = jnp.clip(trans_steps * self.dt / cfg.regime.transition_seconds, 0.0, 1.0)
-        task = task_reward(regime, alpha, k_cmd, k_get, rc)
+        task = task_reward(regime, self._transition_alpha(trans_steps), k_cmd, k_get, rc)
         action_rate = jnp.sum(jnp.square(action - state.last_action))
         q = data.qpos[7:]
         limit = jnp.sum(jnp.maximum(q - self.soft_hi, 0.0) + jnp.maximum(self.soft_lo - q, 0.0))
@@ -526,6 +520,21 @@ class G1Env:
 
 # ====================================================================== shared pure functions
 KERNEL_TERMS = ("root_pos", "root_ori", "body_pos", "body_ori", "body_lin_vel", "body_ang_vel")
+
+
+def robot_geom_extent(m: mujoco.MjModel):
+    """Robot collision geoms (all but the floor) with each one's radius and capsule half-length
+    (0 for spheres): the inputs of `lowest_geom_z`."""
+    floor = m.geom("floor").id
+    geoms = np.array([g for g in range(m.ngeom) if g != floor])
+    half = np.where(m.geom_type[geoms] == int(mujoco.mjtGeom.mjGEOM_CAPSULE), m.geom_size[geoms, 1], 0.0)
+    return geoms, m.geom_size[geoms, 0].astype(np.float32), half.astype(np.float32)
+
+
+def lowest_geom_z(center_z, zaxis_z, radius, half_length):
+    """Lowest world z of spheres and capsules from their centre height and the z component of
+    their axis (numpy or jnp arrays: shared by the env and the plain-MuJoCo evaluator)."""
+    return center_z - radius - half_length * abs(zaxis_z)
 
 
 def positions_and_velocities(model, data):

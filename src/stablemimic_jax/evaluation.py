@@ -78,6 +78,7 @@ import numpy as np
 from stablemimic_jax import env as E
 from stablemimic_jax import g1
 from stablemimic_jax import networks as N
+from stablemimic_jax.config import ResetConfig
 from stablemimic_jax.export import actor_params_of, kind_of, normalizer_mean_std
 
 REPO = Path(__file__).resolve().parents[2]
@@ -95,7 +96,7 @@ RECOVER_HEIGHT_FRACTION = 0.8
 RECOVER_MPBPE_MM = 100.0
 RECOVER_WINDOW_S = 1.0
 POST_FALL_S = 3.0
-FLOOR_MARGIN = 0.002  # as config.ResetConfig.floor_margin
+FLOOR_MARGIN = ResetConfig().floor_margin  # the env's reset lift
 
 DISTURBANCE_SEED = 20240601
 DIRECTIONS: dict[str, tuple[float, float]] = {"+x": (1.0, 0.0), "-x": (-1.0, 0.0),
@@ -446,11 +447,7 @@ class Runner:
         self.key_body_ids = np.array([m.body(n).id for n in g1.KEY_BODIES])
         self.root_body = m.body(g1.ROOT_BODY).id
         self.torso_body = m.body(g1.ANCHOR_BODY).id
-        floor = m.geom("floor").id
-        self.robot_geoms = np.array([g for g in range(m.ngeom) if g != floor])
-        self.geom_half = np.where(m.geom_type[self.robot_geoms] == int(mujoco.mjtGeom.mjGEOM_CAPSULE),
-                                  m.geom_size[self.robot_geoms, 1], 0.0)
-        self.geom_r = m.geom_size[self.robot_geoms, 0]
+        self.robot_geoms, self.geom_r, self.geom_half = E.robot_geom_extent(m)
         self.joint_lo, self.joint_hi = m.jnt_range[1:, 0], m.jnt_range[1:, 1]
         self.default = g1.DEFAULT_JOINT_POS.astype(np.float64)
         self.scale = g1.ACTION_SCALE.astype(np.float64)
@@ -472,9 +469,8 @@ class Runner:
         d.qvel[3:6] = ang
         d.qvel[6:] = ref.joint_vel[frame]
         mujoco.mj_kinematics(self.model, d)
-        gx = d.geom_xpos[self.robot_geoms]
-        zz = d.geom_xmat[self.robot_geoms, 8]
-        low = np.min(gx[:, 2] - self.geom_r - self.geom_half * np.abs(zz))
+        low = np.min(E.lowest_geom_z(d.geom_xpos[self.robot_geoms, 2], d.geom_xmat[self.robot_geoms, 8],
+                                     self.geom_r, self.geom_half))
         d.qpos[2] += max(0.0, FLOOR_MARGIN - low)
         self.update_kinematics()
         d.ctrl[:] = d.qpos[7:]
