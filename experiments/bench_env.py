@@ -47,29 +47,24 @@ def bench(env, num_envs: int, steps: int, fresh_reset: bool) -> dict:
 
     @jax.jit
     def physics(data):
-        return jax.lax.scan(jax.vmap(lambda d, x: physics_step(d, x), in_axes=(0, None)), data, None,
-                            length=steps)[0]
+        return jax.lax.scan(jax.vmap(physics_step, in_axes=(0, None)), data, None, length=steps)[0]
 
-    vstep = jax.vmap(env.step, in_axes=(0, 0, None))
+    def env_rollout(use_pool: bool):
+        vstep = jax.vmap(env.step, in_axes=(0, 0, None, 0 if use_pool else None))
 
-    @jax.jit
-    def rollout(states, key):
-        def body(s, k):
-            a = 0.3 * jax.random.normal(k, (num_envs, 29))
-            return vstep(s, a, sampler), None
-        return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
+        @jax.jit
+        def run(states, key):
+            # The trainer's convention: one pre-computed reset per env for the whole rollout;
+            # without it each step computes a fresh reset for every env.
+            pool = (jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), sampler)
+                    if use_pool else None)
 
-    vstep_pool = jax.vmap(env.step, in_axes=(0, 0, None, 0))
+            def body(s, k):
+                return vstep(s, 0.3 * jax.random.normal(k, (num_envs, 29)), sampler, pool), None
+            return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
+        return run
 
-    @jax.jit
-    def rollout_pool(states, key):
-        # The trainer's convention: one pre-computed reset per env for the whole rollout.
-        pool = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), sampler)
-
-        def body(s, k):
-            a = 0.3 * jax.random.normal(k, (num_envs, 29))
-            return vstep_pool(s, a, sampler, pool), None
-        return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
+    rollout, rollout_pool = env_rollout(False), env_rollout(True)
 
     _, t_phys_compile = _time(physics, states.data)
     _, t_phys = _time(physics, states.data)
