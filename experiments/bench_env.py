@@ -23,7 +23,9 @@ import mujoco
 from mujoco import mjx
 
 from stablemimic_jax.env import G1Env
-from stablemimic_jax.train import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS, load_libraries, make_config
+from stablemimic_jax.config import make_config
+from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS
+from stablemimic_jax.trainer import load_libraries
 
 
 def _time(fn, *args):

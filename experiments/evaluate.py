@@ -395,7 +395,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                "policy_name": args.policy_name, "policy_info": info, "protocol": args.protocol,
                "motions": ev.resolve_motion_paths(args.motions), "clips": [r.name for r in refs],
                "definitions": {
-                   "control_dt": ev.DT, "physics_dt": 0.005, "substeps": 4, "actions": "deterministic mean",
+                   "control_dt": ev.DT, "physics_dt": ev.SIM_DT, "substeps": ev.N_SUBSTEPS, "actions": "deterministic mean",
                    "deployed_actor": "the ONNX graph as it is (normalized obs clipped to +-obs_clip, action mean "
                                      "to +-action_clip); a checkpoint gets the clips of its config",
                    "init_interval_s": ev.INIT_SECONDS, "push_onset_s_after_start": ev.PUSH_ONSET_S,

@@ -3,7 +3,7 @@
     python -m experiments.export RUN_DIR_OR_CHECKPOINT --out policy.onnx
     python -m experiments.export --random moe --out /tmp/policy.onnx   # random-init actor (tests)
 
-A run dir / checkpoint is read with ``stablemimic_jax.train.load_checkpoint_params(path)`` ->
+A run dir / checkpoint is read with ``stablemimic_jax.checkpoint.load_checkpoint_params(path)`` ->
 ``(kind, params, normalizer_params[, gate_tau])``; the deployed clips come from its saved config
 (``ppo.obs_clip``, ``env.action_clip``; 10 and 5 for configs without them) and go into the graph
 (``Clip`` nodes) and ``policy.json``. Non-finite parameters or normalizer statistics are refused.
@@ -41,11 +41,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             if not args.checkpoint.exists():
                 raise FileNotFoundError(f"{args.checkpoint}: not found")
-            try:
-                from stablemimic_jax.train import load_checkpoint_params
-            except ImportError as e:
-                raise RuntimeError(f"cannot load {args.checkpoint}: stablemimic_jax.train.load_checkpoint_params "
-                                   f"is not available ({e})") from None
+            from stablemimic_jax.checkpoint import load_checkpoint_params
             out = load_checkpoint_params(args.checkpoint)
             kind, params, norm = out[:3]
             tau = args.gate_tau or (float(out[3]) if len(out) > 3 else 1.0)

@@ -47,37 +47,26 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from stablemimic_jax import checkpoint as C
+from stablemimic_jax import config as Cfg
 from stablemimic_jax import train as T
+from stablemimic_jax import trainer as TR
 from stablemimic_jax.motion import MotionFormatError
+from stablemimic_jax.runctl import Interrupted, TrainingError
 
 
-def observation_layout() -> str:
-    from stablemimic_jax import env as E
-    from stablemimic_jax import networks as N
+def observation_layout(history: int = 4) -> str:
+    from stablemimic_jax import obs
 
-    c, g, p = E.COMMAND_DIM, E.GETUP_DIM, E.PROPRIO_DIM
-    lines = [
-        f"actor obs {N.ACTOR_OBS} = {N.HISTORY} history frames (oldest first) x {N.FRAME}:",
-        f"  [{0:>3}:{c:>3})  command {c}: ref joint pos 29, ref joint vel 29, ref anchor orientation 6D",
-        f"  [{c:>3}:{c + g:>3})  get-up slots {g}: always zero for the actor (filled for the critic)",
-        f"  [{c + g:>3}:{c + g + p:>3})  proprio {p}: base ang vel 3, projected gravity 3, joint pos 29, "
-        "joint vel 29, last action 29",
-        f"gate obs {N.GATE_OBS} = the proprio {p} of each of the {N.HISTORY} frames",
-        f"critic obs {E.CRITIC_DIM}:",
-    ]
-    start = 0
-    for name, n in E.CRITIC_LAYOUT:
-        lines.append(f"  [{start:>4}:{start + n:>4})  {name} {n}")
-        start += n
-    return "\n".join(lines)
+    return obs.observation_layout(history)
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("method", nargs="?", choices=T.PRESETS,
+    ap.add_argument("method", nargs="?", choices=Cfg.PRESETS,
                     help="method preset (optional with --resume: the run's own preset is used)")
-    ap.add_argument("--preset", choices=T.SIZES, help="size preset (default full)")
+    ap.add_argument("--preset", choices=Cfg.SIZES, help="size preset (default full)")
     ap.add_argument("--num-envs", type=int, help="parallel envs (must be divisible by ppo.minibatches)")
     ap.add_argument("--iterations", type=int, help="total PPO iterations of the run")
     ap.add_argument("--motions", nargs="+", metavar="PATH", help="command motion files (.csv/.npz/dir)")
@@ -106,7 +95,7 @@ def _resolve(paths: Sequence[str]) -> tuple[str, ...]:
     return tuple(str(Path(p).expanduser().resolve()) for p in paths)
 
 
-def build_config(args: argparse.Namespace) -> T.TrainConfig:
+def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
     """Config from the CLI (or from the checkpoint for --resume); raises ValueError."""
     fields: dict = {}
     if args.iterations is not None:
@@ -120,8 +109,8 @@ def build_config(args: argparse.Namespace) -> T.TrainConfig:
         if fixed:
             raise ValueError(f"{', '.join(fixed)} cannot change when resuming (the run's saved config is used)")
         try:
-            src = T.resume_source(args.resume)
-            cfg = T.resume_config(args.resume)
+            src = C.resume_source(args.resume)
+            cfg = C.resume_config(args.resume)
         except FileNotFoundError as e:
             raise ValueError(str(e)) from None
         if args.method is not None and args.method != cfg.preset:
@@ -129,8 +118,8 @@ def build_config(args: argparse.Namespace) -> T.TrainConfig:
         if args.preset is not None and args.preset != cfg.size:
             raise ValueError(f"--resume {args.resume} is a {cfg.size!r}-size run; --preset cannot change when resuming")
         cfg = dataclasses.replace(cfg, **fields)
-        cfg = T.apply_overrides(cfg, args.overrides)
-        T.validate_config(cfg)
+        cfg = Cfg.apply_overrides(cfg, args.overrides)
+        Cfg.validate_config(cfg)
         if cfg.iterations < src.iteration:
             raise ValueError(f"--iterations {cfg.iterations} is below the run's current iteration {src.iteration} "
                              f"({src.path}); give --iterations >= {src.iteration}")
@@ -143,10 +132,8 @@ def build_config(args: argparse.Namespace) -> T.TrainConfig:
         fields["motions"] = _resolve(args.motions)
     if args.getup_motions:
         fields["getup_motions"] = _resolve(args.getup_motions)
-    overrides = list(args.overrides)
-    if args.num_envs is not None:
-        overrides.insert(0, f"ppo.num_envs={args.num_envs}")
-    return T.make_config(args.method, args.preset or "full", overrides, **fields)
+    return Cfg.make_config(args.method, args.preset or "full", list(args.overrides), num_envs=args.num_envs,
+                           **fields)
 
 
 # README "Measured": one H100, moe at 4096 envs x 24 steps: rollout 0.74 s + update 0.06 s.
@@ -160,7 +147,7 @@ def _nbytes(tree) -> int:
     return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
 
 
-def plan(cfg: T.TrainConfig, trainer: T.Trainer, start_iteration: int = 0) -> str:
+def plan(cfg: Cfg.TrainConfig, trainer: TR.Trainer, start_iteration: int = 0) -> str:
     """What a run is about to do, with a rough time and memory estimate: the time scales the
     README's H100 figure by the batch size; the memory counts the arrays of the training state
     (env states, exact shapes), the per-rollout reset pool (one more env state per env) and the
@@ -215,7 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = build_config(args)
         t0 = time.perf_counter()
-        trainer = T.Trainer(cfg)  # loads and checks the motions, builds env + networks; no compile
+        trainer = TR.Trainer(cfg)  # loads and checks the motions, builds env + networks; no compile
         build_s = time.perf_counter() - t0
     except (ValueError, MotionFormatError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -233,19 +220,19 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"({_names(get.clip_names)}); recovery reset fraction {cfg.env.reset.recovery_fraction}")
     print(f"built env and networks in {build_s:.1f}s")
     if cfg.size == "full":
-        start = T.resume_source(args.resume).iteration if args.resume is not None else 0
+        start = C.resume_source(args.resume).iteration if args.resume is not None else 0
         print(plan(cfg, trainer, start), flush=True)
     if args.dry_run:
         from stablemimic_jax import networks as N
         print(N.summary(trainer.init_params()))
-        print(observation_layout())
-        print(json.dumps(T.config_to_dict(cfg)["ppo"], indent=None))
+        print(observation_layout(cfg.env.history))
+        print(json.dumps(Cfg.config_to_dict(cfg)["ppo"], indent=None))
         return 0
 
     if args.out is not None:
         out = args.out
     elif args.resume is not None:
-        out = T.run_folder_of(args.resume)
+        out = C.run_folder_of(args.resume)
     else:
         tag = cfg.preset + ("-smoke" if cfg.size == "smoke" else "")
         out = Path("runs") / f"{tag}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -258,9 +245,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         T.train(cfg, out, resume=args.resume, trainer=trainer, tensorboard=not args.no_tensorboard,
                 max_minutes=args.max_minutes)
-    except T.Interrupted as e:
+    except Interrupted as e:
         return e.exit_code
-    except T.TrainingError as e:
+    except TrainingError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except (ValueError, MotionFormatError, FileNotFoundError) as e:  # ResumeError, CheckpointError, ...

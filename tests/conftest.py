@@ -6,11 +6,12 @@ shares the one `env_batch` fixture below.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import jax
 import pytest
+
+from stablemimic_jax.paths import lafan_dir  # $STABLEMIMIC_LAFAN_DIR or ../shared/data/lafan1_g1
 
 REPO = Path(__file__).resolve().parents[1]
 BATCH = 4
@@ -18,11 +19,6 @@ BATCH = 4
 
 # The clips the real-data tests read; the data counts as present only when these files are.
 LAFAN_CLIPS = ("dance1_subject1", "fallAndGetUp1_subject1")
-
-
-def lafan_dir() -> Path:
-    env = os.environ.get("STABLEMIMIC_LAFAN_DIR")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "lafan1_g1"
 
 
 def lafan_available(d: Path | None = None) -> bool:

@@ -239,3 +239,40 @@ def test_random_steps_stay_finite_and_do_not_recompile(env_batch):
         assert np.all(np.isfinite(np.asarray(s.reward)))
     assert env_batch.step._cache_size() == 1  # the second and later calls reuse one compile
     assert seen & {TRACKING, RECOVERY}
+
+
+# ------------------------------------------------------------------ a second robot
+def test_toy_23dof_robot_spec_builds_an_env_that_steps():
+    """A second RobotSpec (the G1 without its 6 wrist joints, removed from the MJCF with MjSpec)
+    and motions with those joint columns dropped: the env, its layout and the networks follow."""
+    from stablemimic_jax import networks as N
+    from stablemimic_jax import obs, paths, robot
+    from stablemimic_jax.config import EnvConfig
+    from stablemimic_jax.env import G1Env
+    from stablemimic_jax.motion import MotionLibrary, load_motions
+
+    keep = tuple(j for j in g1.JOINT_NAMES if "wrist" not in j)
+    spec = robot.joint_subset(g1.SPEC, keep)
+    assert spec.num_joints == 23 and spec.mj_model().nu == 23
+    idx = [g1.JOINT_NAMES.index(j) for j in keep]
+    sub = lambda m: {**m, "joint_pos": m["joint_pos"][:, idx], "joint_vel": m["joint_vel"][:, idx],
+                     "joint_names": np.array(keep)}
+    lib = lambda files: MotionLibrary.from_motions([sub(m) for m in load_motions(list(files))],
+                                                   body_names=spec.key_bodies, robot=spec)
+    env = G1Env(lib(paths.DEFAULT_MOTIONS), lib(paths.DEFAULT_GETUP_MOTIONS), EnvConfig(history=2), robot=spec)
+    lay = env.layout
+    assert lay == obs.make_layout(spec, 2)
+    assert (lay.frame_size, lay.actor_size, lay.gate_size) == (52 + 52 + 75, 2 * 179, 2 * 75)
+    assert lay.critic_size == 2 * 179 + 14 * 36 + 17 + 6 + 17
+    s0 = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    s = s0
+    for i in range(5):
+        s = step(s, 0.1 * jax.random.normal(jax.random.PRNGKey(i), (23,)), None, s0)
+        assert s.obs.shape == (lay.actor_size,) and s.critic_obs.shape == (lay.critic_size,)
+        assert np.all(np.isfinite(np.asarray(s.obs))) and np.all(np.isfinite(np.asarray(s.critic_obs)))
+        assert np.isfinite(float(s.reward))
+    nets = N.make_networks("moe", layout=lay)
+    mean, _, aux = nets.actor_apply(nets.init(jax.random.PRNGKey(0)), s.obs[None])
+    assert mean.shape == (1, 23) and aux["gate_weights"].shape == (1, 2)
+    assert nets.critic_apply(nets.init(jax.random.PRNGKey(0)), s.critic_obs[None]).shape == (1,)

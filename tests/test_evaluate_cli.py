@@ -79,11 +79,11 @@ def _one_error_line(capfd) -> str:
 def _write_checkpoint(run: Path, kind: str, params, norm) -> Path:
     """A training run folder with one checkpoint in the trainer's format (orbax item of flat
     leaves + JSON sidecar with config and leaf paths), holding just the deployable leaves that
-    ``train.load_checkpoint_params`` reads."""
+    ``checkpoint.load_checkpoint_params`` reads."""
     import jax
     import orbax.checkpoint as ocp
 
-    from stablemimic_jax import train as T
+    from stablemimic_jax import config as T
 
     cfg = T.make_config("moe" if kind == "moe" else "mlp", "smoke")
     leaves, paths = [], []
@@ -435,7 +435,7 @@ def test_export_refuses_non_finite_params(tmp_path, capfd):
 
 
 def test_deploy_clips_from_config_with_fallbacks():
-    from stablemimic_jax import train as T
+    from stablemimic_jax import config as T
 
     new = SimpleNamespace(ppo=SimpleNamespace(obs_clip=3.0), env=SimpleNamespace(action_clip=2.0))
     assert export.deploy_clips(new) == (3.0, 2.0)

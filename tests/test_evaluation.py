@@ -334,3 +334,19 @@ def test_recovery_aggregate_all_trials_denominator_and_pooled_p95(stand_ref):
     assert row["limb_speed_p95"] == pytest.approx(10.0) and trials[0]["limb_speed_p95"] == pytest.approx(1.0)
     assert row["limb_path_length"] == pytest.approx(np.mean([12.0, 120.0]), rel=1e-5)
     assert row["recovery_time_s"] is None  # nobody fell and recovered
+
+
+def test_evaluator_does_not_import_the_trainer():
+    import subprocess
+    import sys
+
+    code = "import sys, stablemimic_jax.evaluation; print('stablemimic_jax.train' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "False"
+
+
+def test_push_world_force_in_the_torso_heading_frame():
+    yaw = np.pi / 2  # torso facing +y: a forward (+x heading) push acts along world +y
+    q = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    np.testing.assert_allclose(ev.Push(0, 10, (1.0, 0.0), 550.0).world_force(q), [0.0, 550.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(ev.Push(0, 10, (0.0, 1.0), 500.0).world_force(q), [-500.0, 0.0, 0.0], atol=1e-9)

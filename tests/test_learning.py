@@ -20,7 +20,8 @@ from stablemimic_jax.config import RewardConfig
 from stablemimic_jax.env import RECOVERY, TERMINATION_CAUSES, TRACKING
 from stablemimic_jax.losses import PPOBatch, ppo_loss
 from stablemimic_jax.sampler import BinTable, SamplerState, update_from_rollout
-from stablemimic_jax.train import PPOConfig, clip_each_network, make_config
+from stablemimic_jax.config import PPOConfig, make_config
+from stablemimic_jax.trainer import clip_each_network
 
 
 # ------------------------------------------------------------------------------ reward table
@@ -215,7 +216,7 @@ def test_transition_samples_weigh_more_in_gate_ce():
 # ------------------------------------------------------------------------------ trainer-level checks
 @pytest.fixture(scope="module")
 def small_trainer(libraries):
-    from stablemimic_jax.train import Trainer
+    from stablemimic_jax.trainer import Trainer
     cfg = make_config("moe", "smoke", overrides=["ppo.num_envs=8", "ppo.rollout_steps=8", "ppo.minibatches=2",
                                                  "ppo.epochs=1"])
     tr = Trainer(cfg, *libraries)
@@ -274,7 +275,7 @@ def test_nonfinite_update_is_skipped(small_trainer):
     """An update that turns non-finite (here an infinite entropy weight, which validation would
     refuse) is skipped: params stay as they were and the skip is reported."""
     import copy
-    from stablemimic_jax.train import _Compiled
+    from stablemimic_jax.trainer import _Compiled
     tr, ts0 = small_trainer
     bad = copy.copy(tr)
     bad.loss_config = dataclasses.replace(tr.loss_config, entropy_coef=float("inf"))

@@ -12,6 +12,7 @@ import pytest
 from brax.training.acme import running_statistics
 
 from stablemimic_jax import losses as L
+from stablemimic_jax.config import PPOLossConfig
 from stablemimic_jax import networks as N
 
 # --------------------------------------------------------------------------------------------- GAE
@@ -213,10 +214,13 @@ def _batch(nets: N.Networks, params: dict, norm: N.NormalizerParams, seed: int =
         dones=jnp.zeros((T, B)).at[1, 0].set(1.0), is_transition=(regime == 2).astype(jnp.float32))
 
 
-CONFIG = L.PPOLossConfig(entropy_coef=0.005, alignment_coef=0.05)
+# The loss view spelled out (PPOLossConfig has no defaults): rsl_rl's summed entropy, no obs clip.
+CONFIG = PPOLossConfig(entropy_coef=0.005, alignment_coef=0.05, clip=0.2, value_coef=1.0, value_clipped=True,
+                       gate_ce_coef=0.1, consistency_coef=0.01, transition_ce_weight=1.0,
+                       entropy_reduction="sum", obs_clip=None)
 
 
-def _combined(m: dict, c: L.PPOLossConfig) -> float:
+def _combined(m: dict, c: PPOLossConfig) -> float:
     return float(m["surrogate"] + c.value_coef * m["value"] - c.entropy_coef * m["entropy"]
                  + c.gate_ce_coef * m["gate_ce"] + c.consistency_coef * m["gate_consistency"]
                  + c.alignment_coef * m["expert_alignment"])

@@ -16,8 +16,8 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPT = r"""
 import jax, numpy as np
 assert len(jax.devices()) == 2, jax.devices()
-from stablemimic_jax import train as T
-from stablemimic_jax.train import Trainer, make_config
+from stablemimic_jax.config import make_config
+from stablemimic_jax.trainer import Trainer
 
 def one_update(devices):
     cfg = make_config("moe", "smoke", devices=devices, clip_frames=60,

@@ -33,6 +33,44 @@ def test_layout_constants() -> None:
     assert (N.FRAME, N.ACTOR_OBS, N.GATE_OBS, N.CRITIC_OBS, N.ACTION) == (221, 884, 372, 1428, 29)
 
 
+def test_obs_layout_sizes_against_the_paper() -> None:
+    from stablemimic_jax import env as E
+    from stablemimic_jax import export, obs
+
+    lay = obs.make_layout()
+    assert (lay.actor_size, lay.gate_size, lay.critic_size) == (884, 372, 1428)
+    assert (lay.group_size("command"), lay.group_size("getup"), lay.group_size("proprio")) == (64, 64, 93)
+    assert lay == obs.LAYOUT == N.make_networks().layout
+    assert dict(lay.critic_layout) == {"history_with_getup": 884, "key_bodies": 504, "floor_contact": 17,
+                                       "randomization": 6, "regime_and_timers": 17}
+    assert (E.FRAME_DIM, E.CRITIC_DIM, E.COMMAND_DIM, E.GETUP_DIM, E.PROPRIO_DIM) == (221, 1428, 64, 64, 93)
+    # the 58 un-noised command entries, 6 anchor-orientation noise entries, get-up and last action clean
+    from stablemimic_jax.config import NoiseConfig
+
+    nz = np.flatnonzero(lay.noise_scale(NoiseConfig()))
+    assert nz[0] == 58 and len(nz) == 6 + 3 + 3 + 29 + 29
+    np.testing.assert_array_equal(export.gate_indices(), np.concatenate(
+        [f * 221 + 128 + np.arange(93) for f in range(4)]))
+    assert "actor obs 884 = 4 history frames" in obs.observation_layout()
+
+
+@pytest.mark.parametrize("history", [2, 6])
+def test_other_history_lengths_build_consistent_networks(history) -> None:
+    from stablemimic_jax import obs
+
+    lay = obs.make_layout(history=history)
+    assert lay.actor_size == history * 221 and lay.gate_size == history * 93
+    assert lay.critic_size == history * 221 + 504 + 17 + 6 + 17
+    nets = N.make_networks("moe", layout=lay)
+    params = nets.init(jax.random.PRNGKey(0))
+    assert params["actor"]["gate"]["hidden_0"]["kernel"].shape == (lay.gate_size, 128)
+    mean, _, aux = nets.actor_apply(params, jnp.ones((3, lay.actor_size)))
+    assert mean.shape == (3, 29) and aux["gate_weights"].shape == (3, 2)
+    assert nets.critic_apply(params, jnp.ones((3, lay.critic_size))).shape == (3,)
+    norm = N.init_normalizer_params(layout=lay)
+    assert norm["actor"].mean.shape == (lay.actor_size,) and norm["critic"].mean.shape == (lay.critic_size,)
+
+
 def test_moe_param_count_matches_paper_exactly(moe) -> None:
     _, params = moe
     expert = _dense(884, 512) + _dense(512, 256) + _dense(256, 128) + _dense(128, 29)

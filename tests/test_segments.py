@@ -302,22 +302,23 @@ def test_env_samples_recovery_frames_inside_segments_and_targets_their_end(real)
 
 
 def test_trainer_load_libraries_segments_getups_by_default(lafan):
-    from stablemimic_jax import train as T
+    from stablemimic_jax import config as T
+    from stablemimic_jax.trainer import load_libraries
 
     clip = str(lafan / "fallAndGetUp1_subject1.csv")
     dance = str(REPO / "motions" / "dance_default.csv")
     cfg = T.make_config("moe", "smoke", motions=(dance,), getup_motions=(clip,))
     assert cfg.segment_getups is True
-    _, get = T.load_libraries(cfg)
+    _, get = load_libraries(cfg)
     segs = M.find_getup_segments(_convert(Path(clip)))
     assert get.clip_names == tuple(s.name for s in segs)
     np.testing.assert_array_equal(np.asarray(get.lengths), [s.num_frames for s in segs])
-    _, whole = T.load_libraries(T.make_config("moe", "smoke", ["segment_getups=false"],
-                                              motions=(dance,), getup_motions=(clip,)))
+    _, whole = load_libraries(T.make_config("moe", "smoke", ["segment_getups=false"],
+                                            motions=(dance,), getup_motions=(clip,)))
     assert whole.clip_names == ("fallAndGetUp1_subject1",) and int(whole.lengths[0]) == 8411
     # clip_frames truncates each segment
-    _, short = T.load_libraries(T.make_config("moe", "smoke", motions=(dance,), getup_motions=(clip,),
-                                              clip_frames=120))
+    _, short = load_libraries(T.make_config("moe", "smoke", motions=(dance,), getup_motions=(clip,),
+                                            clip_frames=120))
     np.testing.assert_array_equal(np.asarray(short.lengths), np.minimum([s.num_frames for s in segs], 120))
 
 

@@ -30,15 +30,22 @@ if str(REPO) not in sys.path:  # `experiments` is a top-level folder of the repo
     sys.path.insert(0, str(REPO))
 
 from experiments import train as cli  # noqa: E402
+from stablemimic_jax import checkpoint as C  # noqa: E402
+from stablemimic_jax import config as Cfg  # noqa: E402
 from stablemimic_jax import networks as N  # noqa: E402
+from stablemimic_jax import paths as P  # noqa: E402
+from stablemimic_jax import rewards as R  # noqa: E402
+from stablemimic_jax import runctl as RC  # noqa: E402
+from stablemimic_jax import runlog as RL  # noqa: E402
 from stablemimic_jax import train as T  # noqa: E402
+from stablemimic_jax import trainer as TR  # noqa: E402
 
 LAFAN = REPO.parent / "shared" / "data" / "lafan1_g1"
 
 
 def _motion_args() -> list[str]:
     """The embedded defaults once they exist, else two LAFAN clips."""
-    if all(Path(p).is_file() for p in T.DEFAULT_MOTIONS + T.DEFAULT_GETUP_MOTIONS):
+    if all(Path(p).is_file() for p in P.DEFAULT_MOTIONS + P.DEFAULT_GETUP_MOTIONS):
         return []
     return ["--motions", str(LAFAN / "dance1_subject1.csv"),
             "--getup-motions", str(LAFAN / "fallAndGetUp1_subject1.csv")]
@@ -56,9 +63,9 @@ TINY = ["ppo.num_envs=4", "ppo.rollout_steps=4", "ppo.epochs=1", "ppo.minibatche
 
 @pytest.fixture(scope="session")
 def tiny():
-    cfg = T.make_config("moe", "smoke", TINY, iterations=1, clip_frames=300, checkpoint_every=0,
+    cfg = Cfg.make_config("moe", "smoke", TINY, iterations=1, clip_frames=300, checkpoint_every=0,
                         **_motion_fields())
-    return cfg, T.Trainer(cfg)
+    return cfg, TR.Trainer(cfg)
 
 
 @pytest.fixture
@@ -66,7 +73,7 @@ def no_compile(monkeypatch):
     """Any attempt to compile a training function fails the test."""
     def boom(self, *a, **k):
         raise AssertionError(f"{self.name} was compiled")
-    monkeypatch.setattr(T._Compiled, "__call__", boom)
+    monkeypatch.setattr(TR._Compiled, "__call__", boom)
 
 
 def _host(tree):
@@ -103,7 +110,7 @@ def test_dry_run_parameter_counts_and_layout(capsys, no_compile):
 
 
 def test_presets():
-    moe, mlp, base = (T.make_config(p) for p in T.PRESETS)
+    moe, mlp, base = (Cfg.make_config(p) for p in Cfg.PRESETS)
     assert (moe.actor, mlp.actor, base.actor) == ("moe", "mlp", "mlp")
     assert moe.ppo.num_envs == mlp.ppo.num_envs == base.ppo.num_envs == 4096
     assert moe.ppo == mlp.ppo and moe.env == mlp.env
@@ -117,10 +124,21 @@ def test_presets():
     # the readings (README "Readings"): transition 4.0 on transition samples' gate CE, entropy mean
     assert (p.transition_coef, p.transition_coef_on, p.entropy_reduction, p.grad_clip) == (
         4.0, "gate_ce", "mean", "per_network")
-    smoke = T.make_config("tracking_only", "smoke")
+    smoke = Cfg.make_config("tracking_only", "smoke")
     assert smoke.ppo.num_envs == 32 and smoke.iterations <= 5 and smoke.ppo.rollout_steps == 24
     assert smoke.env.reset.recovery_fraction == 0.0
-    assert T.config_from_dict(json.loads(json.dumps(T.config_to_dict(smoke)))) == smoke
+    assert Cfg.config_from_dict(json.loads(json.dumps(Cfg.config_to_dict(smoke)))) == smoke
+
+
+def test_num_envs_flag_sets_the_field():
+    """``--num-envs`` replaces the size preset's ``ppo.num_envs`` (validated as any config);
+    ``--set ppo.num_envs=...`` still comes after it."""
+    build = lambda *a: cli.build_config(cli._parser().parse_args(["moe", "--preset", "smoke", *a]))  # noqa: E731
+    assert build("--num-envs", "8").ppo.num_envs == 8
+    assert build("--num-envs", "8", "--set", "ppo.num_envs=16").ppo.num_envs == 16
+    assert build().ppo.num_envs == 32
+    with pytest.raises(ValueError, match="divisible by ppo.minibatches"):
+        build("--num-envs", "30")
 
 
 def test_bad_config_errors_before_compile(capsys, no_compile):
@@ -136,9 +154,9 @@ def test_bad_config_errors_before_compile(capsys, no_compile):
     assert e.value.code == 2
     assert cli.main([]) == 2
     with pytest.raises(ValueError, match="unknown preset"):
-        T.make_config("nope")
+        Cfg.make_config("nope")
     with pytest.raises(ValueError, match="unknown size preset"):
-        T.make_config("moe", "huge")
+        Cfg.make_config("moe", "huge")
 
 
 def test_missing_or_invalid_motion_errors_before_compile(tmp_path, capsys, no_compile):
@@ -170,18 +188,18 @@ def test_one_iteration_is_on_policy_changes_params_and_stays_finite(tiny):
     ts, metrics = tr.update(ts, traj)
     m = {k: float(v) for k, v in jax.device_get(metrics).items()}
 
-    assert int(ts.iteration) == 1 and T.env_steps_of(ts) == 2 * 16  # + the normalizer warm-up rollout
+    assert int(ts.iteration) == 1 and TR.env_steps_of(ts) == 2 * 16  # + the normalizer warm-up rollout
     changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != b)), ts.params, params0))
     assert all(changed), "every parameter array should move after one adam step"
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(ts.params))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(ts.normalizer))
-    nan_ok = {"episode/length", "episode/return"} | {f"gate/motion_weight_{n}" for n in T.REGIME_NAMES} | {
+    nan_ok = {"episode/length", "episode/return"} | {f"gate/motion_weight_{n}" for n in R.REGIME_NAMES} | {
         "gate/motion_weight_target_recovery", "gate/motion_weight_target_motion",
         "episode/length_tracking", "episode/length_recovery"}  # NaN: no such sample
     for k, v in m.items():
         # per-regime reward terms are NaN for a regime with no sample in this tiny rollout
         assert np.isfinite(v) or k in nan_ok or (k.startswith("reward_") and not k.startswith("reward_tracking")), (k, v)
-    assert abs(sum(m[f"regime/frac_{n}"] for n in T.REGIME_NAMES) - 1.0) < 1e-6
+    assert abs(sum(m[f"regime/frac_{n}"] for n in R.REGIME_NAMES) - 1.0) < 1e-6
     assert cfg.ppo.lr_min <= m["ppo/lr"] <= cfg.ppo.lr_max
     assert float(ts.lr) == pytest.approx(float(ts.opt_state.hyperparams["learning_rate"]))
     assert m["loss/gate_ce"] > 0.0 and m["loss/entropy"] > 0.0
@@ -194,23 +212,23 @@ def test_resume_equals_straight_run(tiny, tmp_path):
     run = tmp_path / "b"
     half = T.train(dataclasses.replace(cfg, iterations=2), run, trainer=tr)
     assert int(half.iteration) == 2
-    assert [p.name for p in T.complete_checkpoints(run)] == ["ckpt_00000002"]
+    assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000002"]
     resumed = T.train(dataclasses.replace(cfg, iterations=4), run, resume=run, trainer=tr)
 
     a, b = _host(straight), _host(resumed)
     assert jax.tree.structure(a) == jax.tree.structure(b)
     for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree.leaves(b)):
         np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-6, err_msg=jax.tree_util.keystr(path))
-    assert int(resumed.iteration) == 4 and T.env_steps_of(resumed) == (4 + 1) * 16  # + warm-up
+    assert int(resumed.iteration) == 4 and TR.env_steps_of(resumed) == (4 + 1) * 16  # + warm-up
 
     # run folder: resolved config, csv of every logged iteration, TensorBoard events, checkpoints
-    assert T.config_from_dict(json.loads((run / "config.json").read_text())) == dataclasses.replace(cfg, iterations=4)
+    assert Cfg.config_from_dict(json.loads((run / "config.json").read_text())) == dataclasses.replace(cfg, iterations=4)
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     header = rows[0].split(",")
     assert header[:2] == ["iteration", "env_steps"] and "time/rollout_s" in header and "time/update_s" in header
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3", "4"]
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
-    assert [p.name for p in T.complete_checkpoints(run)] == ["ckpt_00000002", "ckpt_00000004"]
+    assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000002", "ckpt_00000004"]
     meta = json.loads((run / "checkpoints" / "ckpt_00000004.json").read_text())
     assert meta["iteration"] == 4 and meta["config"]["ppo"]["num_envs"] == 4
 
@@ -219,16 +237,16 @@ def test_resume_equals_straight_run(tiny, tmp_path):
     ck = run / "checkpoints"
     (ck / "ckpt_00000006.orbax-checkpoint-tmp-1712345678").mkdir()
     (ck / "ckpt_00000005").mkdir()
-    assert T.resolve_checkpoint(run).name == "ckpt_00000004"
+    assert C.resolve_checkpoint(run).name == "ckpt_00000004"
     restored = _host(tr.restore(run))
     for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(x, y)
     with pytest.raises(FileNotFoundError, match="incomplete"):
-        T.resolve_checkpoint(ck / "ckpt_00000005")
+        C.resolve_checkpoint(ck / "ckpt_00000005")
 
     # only the newest `keep` complete checkpoints survive a save
-    T.save_checkpoint(run, resumed, cfg, keep=1)
-    assert [p.name for p in T.complete_checkpoints(run)] == ["ckpt_00000004"]
+    C.save_checkpoint(run, resumed, cfg, keep=1)
+    assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000004"]
     assert not (ck / "ckpt_00000002").exists() and not (ck / "ckpt_00000002.json").exists()
 
     # CLI resume: the run's saved config, with a longer horizon
@@ -248,7 +266,7 @@ def test_checkpoint_to_deployable_policy_and_onnx(tiny, tmp_path):
     cfg, tr = tiny
     run = tmp_path / "run"
     ts = T.train(dataclasses.replace(cfg, iterations=1), run, trainer=tr, tensorboard=False)
-    kind, params, norm, tau = T.load_checkpoint_params(run)
+    kind, params, norm, tau = C.load_checkpoint_params(run)
     assert (kind, tau) == ("moe", cfg.ppo.gate_tau)
     for x, y in zip(jax.tree.leaves(_host(ts.params)), jax.tree.leaves(_host(params))):
         np.testing.assert_array_equal(x, y)
@@ -279,17 +297,17 @@ def test_nonfinite_config_refused_before_compile(capsys, no_compile):
     assert cli.main(["moe", "--set", "env.randomization.friction=0.3,inf"]) == 2
     assert "env.randomization.friction[1] must be a finite number" in capsys.readouterr().err
     # a config read back from JSON (a checkpoint sidecar / artifact) is validated the same way
-    d = T.config_to_dict(T.make_config("moe", "smoke"))
+    d = Cfg.config_to_dict(Cfg.make_config("moe", "smoke"))
     d["ppo"]["learning_rate"] = float("nan")
     with pytest.raises(ValueError, match="ppo.learning_rate must be a finite number"):
-        T.validate_config(T.config_from_dict(json.loads(json.dumps(d))))
+        Cfg.validate_config(Cfg.config_from_dict(json.loads(json.dumps(d))))
     with pytest.raises(ValueError, match="max_nonfinite must be >= 1"):
-        T.make_config("moe", "smoke", ["max_nonfinite=0"])
+        Cfg.make_config("moe", "smoke", ["max_nonfinite=0"])
 
 
 def test_nonfinite_guard_counts_in_a_row(capsys):
-    g = T.NonfiniteGuard(3)
-    bad, good = {T.GUARD_METRIC: 1.0}, {T.GUARD_METRIC: 0.0}
+    g = RC.NonfiniteGuard(3)
+    bad, good = {RC.GUARD_METRIC: 1.0}, {RC.GUARD_METRIC: 0.0}
     assert not g.observe(1, {})  # an update without the guard metric counts as fine
     assert not g.observe(2, bad) and not g.observe(3, bad)
     assert not g.observe(4, good)  # a good update resets the streak, not the total
@@ -300,7 +318,7 @@ def test_nonfinite_guard_counts_in_a_row(capsys):
     assert len(lines) == 5 and all(line.startswith("warning: iteration ") for line in lines)
     assert "iteration 2: non-finite" in lines[0] and "(1 in a row, 1 in this run" in lines[0]
     assert "(3 in a row, 5 in this run" in lines[-1]
-    assert "UPDATE SKIPPED" in T.progress_line(7, 10, bad) and "SKIPPED" not in T.progress_line(7, 10, good)
+    assert "UPDATE SKIPPED" in RL.progress_line(7, 10, bad) and "SKIPPED" not in RL.progress_line(7, 10, good)
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
@@ -324,7 +342,7 @@ def _fake_state(big: int = 300_000):
     """A TrainingState of plain arrays (no env), one leaf larger than a small test part."""
     from stablemimic_jax.sampler import SamplerState
     r = np.random.default_rng(0)
-    return T.TrainingState(
+    return TR.TrainingState(
         params={"a": jnp.asarray(r.normal(size=(big,)), jnp.float32), "b": jnp.asarray(r.normal(size=(3, 5)), jnp.float32)},
         opt_state={"count": jnp.asarray(7, jnp.int32), "mu": jnp.asarray(r.normal(size=(1000,)), jnp.float32)},
         normalizer={"mean": jnp.zeros(4), "std": jnp.ones(4)},
@@ -335,15 +353,14 @@ def _fake_state(big: int = 300_000):
 
 
 def test_artifact_parts_manifest_and_atomic_swap(tmp_path, monkeypatch):
-    from stablemimic_jax import checkpoint as C
-    cfg = T.make_config("moe", "smoke")
+    cfg = Cfg.make_config("moe", "smoke")
     ts = _fake_state()
     limit = 512 * 1024  # the 1.2 MB leaf must be split over three parts
-    art = T.save_artifact(tmp_path, ts, cfg, part_limit=limit)
+    art = C.save_artifact(tmp_path, ts, cfg, part_limit=limit)
     assert art == (tmp_path / "artifact").resolve()
     manifest = json.loads((art / "manifest.json").read_text())
     assert manifest["iteration"] == 5 and manifest["env_steps"] == 80 and manifest["omitted"] == ["env_state"]
-    assert T.config_from_dict(manifest["config"]) == cfg and T.artifact_config(tmp_path) == cfg
+    assert Cfg.config_from_dict(manifest["config"]) == cfg and C.artifact_config(tmp_path) == cfg
     files = sorted(p.name for p in art.iterdir())
     assert files == ["manifest.json"] + [f"part_{k:03d}.npz" for k in range(len(manifest["parts"]))]
     assert len(manifest["parts"]) >= 3
@@ -354,7 +371,7 @@ def test_artifact_parts_manifest_and_atomic_swap(tmp_path, monkeypatch):
     assert not any(p.startswith(".env_state") for p in rec)
     assert len(rec[".params['a']"]["chunks"]) >= 3 and rec[".params['a']"]["shape"] == [300_000]
     assert rec[".rng"]["dtype"] == "<u4" and rec[".iteration"]["shape"] == []
-    _, arrays = T.read_artifact(art)
+    _, arrays = C.read_artifact(art)
     want = dict(zip(C.leaf_paths(ts.replace(env_state=None)), jax.tree.leaves(ts.replace(env_state=None))))
     assert sorted(arrays) == sorted(want)
     for k, x in want.items():
@@ -372,37 +389,37 @@ def test_artifact_parts_manifest_and_atomic_swap(tmp_path, monkeypatch):
         return real_savez(f, **arrays)
     monkeypatch.setattr(np, "savez", failing)
     with pytest.raises(OSError, match="No space"):
-        T.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
+        C.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
     monkeypatch.setattr(np, "savez", real_savez)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["artifact"]
-    assert T.read_artifact(tmp_path)[0]["iteration"] == 5
-    T.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
+    assert C.read_artifact(tmp_path)[0]["iteration"] == 5
+    C.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["artifact"]
-    assert T.read_artifact(tmp_path)[0]["iteration"] == 6
+    assert C.read_artifact(tmp_path)[0]["iteration"] == 6
     # a crash between the two renames of the swap: the complete hidden folder is found
     os.rename(tmp_path / "artifact", tmp_path / ".artifact.old-1-abcd")
-    assert T.find_artifact(tmp_path) == tmp_path / ".artifact.old-1-abcd"
+    assert C.find_artifact(tmp_path) == tmp_path / ".artifact.old-1-abcd"
     os.rename(tmp_path / ".artifact.old-1-abcd", tmp_path / "artifact")
 
     # damaged parts are refused, naming the file
     part = art / "part_001.npz"
     data = part.read_bytes()
     part.write_bytes(data[:1000] + bytes([data[1000] ^ 0xFF]) + data[1001:])
-    with pytest.raises(T.CheckpointError, match=r"part_001\.npz: sha256 differs"):
-        T.read_artifact(art)
+    with pytest.raises(C.CheckpointError, match=r"part_001\.npz: sha256 differs"):
+        C.read_artifact(art)
     part.write_bytes(data[: len(data) // 2])
-    with pytest.raises(T.CheckpointError, match=r"part_001\.npz: .* bytes, the manifest says"):
-        T.read_artifact(art)
+    with pytest.raises(C.CheckpointError, match=r"part_001\.npz: .* bytes, the manifest says"):
+        C.read_artifact(art)
     part.write_bytes(data)
 
     # nothing non-finite is ever written
     nan_ts = ts.replace(normalizer={"mean": jnp.full(4, jnp.nan), "std": jnp.ones(4)})
-    with pytest.raises(T.NonFiniteStateError, match="normalizer"):
-        T.save_artifact(tmp_path / "nan", nan_ts, cfg)
-    with pytest.raises(T.NonFiniteStateError, match="normalizer"):
-        T.save_checkpoint(tmp_path / "nan", nan_ts, cfg)
+    with pytest.raises(C.NonFiniteStateError, match="normalizer"):
+        C.save_artifact(tmp_path / "nan", nan_ts, cfg)
+    with pytest.raises(C.NonFiniteStateError, match="normalizer"):
+        C.save_checkpoint(tmp_path / "nan", nan_ts, cfg)
     assert not (tmp_path / "nan").exists()
-    assert T.nonfinite_fields(ts.replace(opt_state={"count": jnp.asarray(1), "mu": jnp.full(3, jnp.inf)})) == ["opt_state"]
+    assert C.nonfinite_fields(ts.replace(opt_state={"count": jnp.asarray(1), "mu": jnp.full(3, jnp.inf)})) == ["opt_state"]
 
 
 def test_atomic_write_error_names_the_target(tmp_path, monkeypatch):
@@ -415,7 +432,7 @@ def test_atomic_write_error_names_the_target(tmp_path, monkeypatch):
         return real_open(path, *a, **k)
     monkeypatch.setattr(builtins, "open", deny)
     with pytest.raises(PermissionError) as info:
-        T._atomic_write_text(tmp_path / "config.json", "{}")
+        C.atomic_write_text(tmp_path / "config.json", "{}")
     msg = str(info.value)
     assert f"cannot write {tmp_path / 'config.json'}" in msg and ".tmp" not in msg
     assert not list(tmp_path.iterdir())
@@ -433,11 +450,11 @@ def test_unwritable_out_is_an_error_naming_it(tmp_path, capsys, no_compile):
 def test_run_logger_truncates_on_resume_and_widens_header(tmp_path):
     def row(i):
         return {"a": float(i)}
-    lg = T.RunLogger(tmp_path, 10, tensorboard=True, stream=open(os.devnull, "w"))
+    lg = RL.RunLogger(tmp_path, 10, tensorboard=True, stream=open(os.devnull, "w"))
     for i in range(1, 6):
         lg.log(i, 16 * i, row(i))
     lg.close()
-    lg = T.RunLogger(tmp_path, 10, tensorboard=True, stream=open(os.devnull, "w"), start_iteration=3)
+    lg = RL.RunLogger(tmp_path, 10, tensorboard=True, stream=open(os.devnull, "w"), start_iteration=3)
     assert lg.dropped_rows == 2
     lg.log(4, 64, {"a": 4.5, "new/key": 1.0})  # a metric that appears later widens the header
     lg.close()
@@ -497,11 +514,11 @@ def test_artifact_resume_matches_checkpoint_resume(tiny, tmp_path):
     assert len(sizes) == 2 and max(sizes) <= 16 * 2**20 and 25e6 < sum(sizes) < 30e6, sizes
 
     ck = tr.restore(run)
-    a = T.restore_artifact(art, tr)
+    a = C.restore_artifact(art, tr)
     _assert_equal_trees(_stored(ck), _stored(a))
     assert jax.tree.structure(a.env_state) == jax.tree.structure(ck.env_state)
     assert not np.array_equal(np.asarray(a.env_state.obs), np.asarray(ck.env_state.obs))  # re-reset
-    _assert_equal_trees(T.restore_artifact(art, tr).env_state, a.env_state)  # ... deterministically
+    _assert_equal_trees(C.restore_artifact(art, tr).env_state, a.env_state)  # ... deterministically
 
     # with the checkpoint's env states put back, the next update is the same, bit for bit
     a = a.replace(env_state=tr.restore(run).env_state)
@@ -513,16 +530,16 @@ def test_artifact_resume_matches_checkpoint_resume(tiny, tmp_path):
     # a shipped policy folder (artifact/, no checkpoints/): deployable params, CLI config, resume
     pol = tmp_path / "policies" / "moe_tiny"
     shutil.copytree(art, pol / "artifact")
-    kind, params, norm, tau = T.load_checkpoint_params(pol)
+    kind, params, norm, tau = C.load_checkpoint_params(pol)
     _assert_equal_trees(tr.restore(run).params, params)
     _assert_equal_trees(tr.restore(run).normalizer, norm)
     assert (kind, tau) == ("moe", cfg.ppo.gate_tau)
     args = cli._parser().parse_args(["--resume", str(pol), "--iterations", "3"])
     assert cli.build_config(args) == dataclasses.replace(cfg, iterations=3)
-    assert T.run_folder_of(pol / "artifact") == pol.resolve() and T.run_folder_of(pol) == pol.resolve()
+    assert C.run_folder_of(pol / "artifact") == pol.resolve() and C.run_folder_of(pol) == pol.resolve()
     done = T.train(dataclasses.replace(cfg, iterations=3), pol, resume=pol, trainer=tr, tensorboard=False)
-    assert int(done.iteration) == 3 and T.env_steps_of(done) == (3 + 1) * 16  # + warm-up
-    assert [p.name for p in T.complete_checkpoints(pol)] == ["ckpt_00000003"]
+    assert int(done.iteration) == 3 and TR.env_steps_of(done) == (3 + 1) * 16  # + warm-up
+    assert [p.name for p in C.complete_checkpoints(pol)] == ["ckpt_00000003"]
     assert json.loads((pol / "artifact" / "manifest.json").read_text())["iteration"] == 3
     assert [r.split(",")[0] for r in (pol / "metrics.csv").read_text().splitlines()[1:]] == ["3"]
 
@@ -532,7 +549,7 @@ def test_healing_checkpoint_truncation_and_horizon(tiny, tmp_path, capsys):
     run = tmp_path / "run"
     c3 = dataclasses.replace(cfg, iterations=3, checkpoint_every=1)
     T.train(c3, run, trainer=tr)
-    ck1, ck2, ck3 = T.complete_checkpoints(run)
+    ck1, ck2, ck3 = C.complete_checkpoints(run)
     good2 = _host(tr.restore(ck2))
 
     # truncate the biggest data file of the newest checkpoint
@@ -543,11 +560,11 @@ def test_healing_checkpoint_truncation_and_horizon(tiny, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"warning: {ck3}: cannot restore (") and err[0].endswith(f"); using {ck2}")
     _assert_equal_trees(good2, ts)
-    kind, params, norm, _ = T.load_checkpoint_params(run)
+    kind, params, norm, _ = C.load_checkpoint_params(run)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"warning: {ck3}: cannot restore")
     _assert_equal_trees(good2.params, params)
-    with pytest.raises(T.CheckpointError, match=re.escape(f"{ck3}: cannot restore")):
+    with pytest.raises(C.CheckpointError, match=re.escape(f"{ck3}: cannot restore")):
         tr.restore(ck3)  # an explicit checkpoint does not fall back
 
     # resume: from ckpt 2; metrics.csv row 3 of the first run is dropped, iteration 3 logged again
@@ -556,7 +573,7 @@ def test_healing_checkpoint_truncation_and_horizon(tiny, tmp_path, capsys):
     out = capsys.readouterr()
     assert f"resumed from {ck2} at iteration 2" in out.out and "dropped 1 row(s)" in out.out
     assert [r.split(",")[0] for r in (run / "metrics.csv").read_text().splitlines()[1:]] == ["1", "2", "3"]
-    assert T.resolve_checkpoint(run) == ck3 and int(tr.restore(ck3).iteration) == 3  # healed: rewritten
+    assert C.resolve_checkpoint(run) == ck3 and int(tr.restore(ck3).iteration) == 3  # healed: rewritten
     starts = sorted([e.step for e in _tb_events(f) if e.HasField("session_log")] for f in (run / "tb").iterdir())
     assert starts == [[], [3]]
 
@@ -599,14 +616,14 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
         calls.append(1)
         if len(calls) <= 2:
             return real(ts, traj)
-        return ts, {T.GUARD_METRIC: jnp.float32(1.0)}
+        return ts, {RC.GUARD_METRIC: jnp.float32(1.0)}
     monkeypatch.setattr(tr, "update", _Patched(real, skipping))
     run = tmp_path / "run"
-    with pytest.raises(T.TrainingError, match=r"3 updates in a row were non-finite and skipped \(iterations 3-3"):
+    with pytest.raises(RC.TrainingError, match=r"3 updates in a row were non-finite and skipped \(iterations 3-3"):
         T.train(dataclasses.replace(cfg, iterations=6, checkpoint_every=1), run, trainer=tr, tensorboard=False)
     out = capsys.readouterr().out
     assert out.count("warning: iteration 3: non-finite") == 3 and "(3 in a row, 3 in this run" in out
-    assert [p.name for p in T.complete_checkpoints(run)] == ["ckpt_00000001", "ckpt_00000002"]
+    assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000001", "ckpt_00000002"]
     assert [r.split(",")[0] for r in (run / "metrics.csv").read_text().splitlines()[1:]] == ["1", "2"]
 
     # an update without the guard that leaves NaN params: stopped at once, nothing saved; CLI status 1
@@ -614,15 +631,15 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
         ts, m = real(ts, traj)
         return ts.replace(params=jax.tree.map(lambda x: x * jnp.nan, ts.params)), m
     monkeypatch.setattr(tr, "update", _Patched(real, poisoned))
-    monkeypatch.setattr(T, "Trainer", lambda c: tr)
+    monkeypatch.setattr(TR, "Trainer", lambda c: tr)
     assert cli.main(["--resume", str(run), "--no-tensorboard"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: the update of iteration 3 left non-finite values in params")
     assert "nothing saved" in err[0] and "ckpt_00000002" in err[0]
-    assert [p.name for p in T.complete_checkpoints(run)] == ["ckpt_00000001", "ckpt_00000002"]
-    for ck in T.complete_checkpoints(run):
-        assert T.nonfinite_fields(tr.restore(ck)) == []
-    assert T.nonfinite_fields(T.restore_artifact(run, tr)) == []
+    assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000001", "ckpt_00000002"]
+    for ck in C.complete_checkpoints(run):
+        assert C.nonfinite_fields(tr.restore(ck)) == []
+    assert C.nonfinite_fields(C.restore_artifact(run, tr)) == []
 
 
 def test_sigint_finishes_the_iteration_saves_and_resumes(tiny, tmp_path, monkeypatch, capsys):
@@ -654,7 +671,7 @@ def test_sigint_finishes_the_iteration_saves_and_resumes(tiny, tmp_path, monkeyp
     out, err = "".join(lines), (tmp_path / "stderr.txt").read_text()
     assert rc == 130, out + err
     assert "SIGINT: finishing this iteration" in err and "Traceback" not in err
-    ckpts = T.complete_checkpoints(run)
+    ckpts = C.complete_checkpoints(run)
     assert len(ckpts) == 1
     k = int(ckpts[0].name.split("_")[1])
     assert 1 <= k < n, out
@@ -662,15 +679,15 @@ def test_sigint_finishes_the_iteration_saves_and_resumes(tiny, tmp_path, monkeyp
     assert json.loads((run / "artifact" / "manifest.json").read_text())["iteration"] == k
     assert [int(r.split(",")[0]) for r in (run / "metrics.csv").read_text().splitlines()[1:]] == list(range(1, k + 1))
 
-    saved = T.checkpoint_config(run)
+    saved = C.checkpoint_config(run)
     assert dataclasses.replace(saved, iterations=cfg.iterations) == cfg  # the session trainer fits
-    monkeypatch.setattr(T, "Trainer", lambda c: tr)
+    monkeypatch.setattr(TR, "Trainer", lambda c: tr)
     capsys.readouterr()
     assert cli.main(["--resume", str(run), "--no-tensorboard"]) == 0
     assert f"resumed from {ckpts[0]} at iteration {k}" in capsys.readouterr().out
     its = [int(r.split(",")[0]) for r in (run / "metrics.csv").read_text().splitlines()[1:]]
     assert its == list(range(1, n + 1))
-    assert T.resolve_checkpoint(run).name == f"ckpt_{n:08d}"
+    assert C.resolve_checkpoint(run).name == f"ckpt_{n:08d}"
 
 
 def test_published_policy_folder(tiny, tmp_path):
@@ -692,7 +709,7 @@ def test_published_policy_folder(tiny, tmp_path):
     assert "| iterations | 1 " in (pol / "README.md").read_text()
     assert resume_source(pol).kind == "artifact" and resume_source(pol).iteration == 1
     onnx = ev.load_policy(pol)
-    kind, params, norm, tau = T.load_checkpoint_params(pol)
+    kind, params, norm, tau = C.load_checkpoint_params(pol)
     jp = ev.JaxPolicy(kind, params, norm, gate_tau=tau, obs_clip=cfg.ppo.obs_clip, action_clip=cfg.env.action_clip)
     obs = np.random.default_rng(0).normal(size=(3, 4, 221)).astype(np.float32)
     obs[:, :, 64:128] = 0.0

@@ -1,6 +1,6 @@
 """Checkpoints and the compact resume artifact of a training run.
 
-Two on-disk forms of a ``TrainingState`` (``stablemimic_jax.train``):
+Two on-disk forms of a ``TrainingState`` (``stablemimic_jax.trainer``):
 
 * **checkpoints** ``<run>/checkpoints/ckpt_<iteration>/`` (orbax, its own tmp dir + rename) with a
   JSON sidecar ``ckpt_<iteration>.json`` written atomically after the orbax directory is final. A
@@ -55,6 +55,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from stablemimic_jax.config import config_from_dict, config_to_dict
 
 CKPT_RE = re.compile(r"^ckpt_(\d+)$")
 ARTIFACT_DIR = "artifact"
@@ -140,15 +142,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _config_dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)
-
-
-def _config_from_dict(d: dict):
-    from stablemimic_jax.train import config_from_dict  # train imports this module
-    return config_from_dict(d)
-
-
 def _strong(tree):
     return jax.tree.map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, tree)
 
@@ -217,7 +210,7 @@ def save_checkpoint(run_dir: str | os.PathLike, ts, cfg, keep: int = 0) -> Path:
     ckptr.save(path, _nonempty(jax.tree.leaves(ts)), force=True)
     ckptr.wait_until_finished()
     ckptr.close()
-    meta = dict(iteration=it, env_steps=_env_steps(ts), time=time.time(), config=_config_dict(cfg),
+    meta = dict(iteration=it, env_steps=_env_steps(ts), time=time.time(), config=config_to_dict(cfg),
                 leaf_paths=leaf_paths(ts))
     atomic_write_text(sidecar, json.dumps(meta, indent=1))
     if keep > 0:
@@ -301,7 +294,7 @@ def _heal(path: str | os.PathLike, load: Callable[[Path], Any], warn: Callable[[
 
 def checkpoint_config(path: str | os.PathLike):
     ck = resolve_checkpoint(path)
-    return _config_from_dict(_sidecar(ck)["config"])
+    return config_from_dict(_sidecar(ck)["config"])
 
 
 def checkpoint_iteration(path: str | os.PathLike) -> int:
@@ -347,7 +340,7 @@ def _deployable_from_checkpoint(ck: Path):
     import orbax.checkpoint as ocp
 
     meta = _sidecar(ck)
-    cfg = _config_from_dict(meta["config"])
+    cfg = config_from_dict(meta["config"])
     saved = {p: i for i, p in enumerate(meta["leaf_paths"])}
     ckptr = ocp.StandardCheckpointer()
     try:
@@ -382,10 +375,13 @@ def _deployable(cfg, lookup: Callable[[str], Any], where: Path):
 
 def _deployable_shapes(cfg) -> dict:
     from stablemimic_jax import networks as N
+    from stablemimic_jax import obs as O
 
-    nets = N.make_networks(cfg.actor, gate_tau=cfg.ppo.gate_tau, init_std=cfg.ppo.init_std)
+    layout = O.make_layout(history=cfg.env.history)
+    nets = N.make_networks(cfg.actor, gate_tau=cfg.ppo.gate_tau, init_std=cfg.ppo.init_std, layout=layout)
     return {"params": jax.eval_shape(nets.init, jax.random.PRNGKey(0)),
-            "normalizer": jax.eval_shape(lambda: N.init_normalizer_params(std_eps=cfg.ppo.normalizer_std_eps))}
+            "normalizer": jax.eval_shape(lambda: N.init_normalizer_params(
+                std_eps=cfg.ppo.normalizer_std_eps, layout=layout))}
 
 
 def load_checkpoint_params(path: str | os.PathLike):
@@ -492,7 +488,7 @@ def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = 
             omitted=list(ARTIFACT_SKIP),
             env_reset=("env states are not stored: on load they are re-reset with trainer.init(seed=s).env_state, "
                        f"s = randint(fold_in(rng, {ARTIFACT_RESET_SALT:#x}), 0, 2**31 - 1)"),
-            part_limit=part_limit, config=_config_dict(cfg), leaves=records, parts=part_meta)
+            part_limit=part_limit, config=config_to_dict(cfg), leaves=records, parts=part_meta)
         atomic_write_text(tmp / MANIFEST, json.dumps(manifest, indent=1))
         _fsync_dir(tmp)
         old = None
@@ -529,7 +525,7 @@ def read_manifest(path: str | os.PathLike) -> tuple[Path, dict]:
 
 
 def artifact_config(path: str | os.PathLike):
-    return _config_from_dict(read_manifest(path)[1]["config"])
+    return config_from_dict(read_manifest(path)[1]["config"])
 
 
 def read_artifact(path: str | os.PathLike, only: tuple[str, ...] | None = None) -> tuple[dict, dict[str, np.ndarray]]:

@@ -1,14 +1,24 @@
-"""All knobs of the method as plain typed data (frozen dataclasses with overrides).
+"""All run configuration as plain typed data (frozen dataclasses with dotted overrides).
 
 `EnvConfig` holds the environment (regimes, resets, rewards, terminations, randomization);
-`PPOConfig` the learner; `TrainConfig` the run. `override(cfg, "env.rewards.lambda_get=3")`
-style overrides are applied by `apply_overrides`.
+`PPOConfig` the learner (`PPOConfig.loss_config()` is the view `losses.ppo_loss` reads);
+`TrainConfig` the run. `make_config` builds a preset, `apply_overrides(cfg, ["env.rewards.lambda_get=3"])`
+applies dotted overrides, `validate_config` checks a config before anything compiles, and
+`config_to_dict` / `config_from_dict` are the ``config.json`` form (old files still load).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
+from typing import Any
+
+from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS
+
+PRESETS = ("moe", "mlp", "tracking_only")
+SIZES = ("full", "smoke")
+ACTORS = ("moe", "mlp")
 
 
 @dataclass(frozen=True)
@@ -135,6 +145,7 @@ class RandomizationConfig:
 class EnvConfig:
     history: int = 4
     action_clip: float = 5.0       # actions are clipped to +-action_clip before use (train, export, eval)
+    physics_impl: str = "jax"      # MJX implementation of the training env: "jax" or "warp" (physics.py)
     rewards: RewardConfig = field(default_factory=RewardConfig)
     reset: ResetConfig = field(default_factory=ResetConfig)
     regime: RegimeConfig = field(default_factory=RegimeConfig)
@@ -147,6 +158,278 @@ class EnvConfig:
             self,
             noise=dataclasses.replace(self.noise, enabled=False),
             randomization=dataclasses.replace(self.randomization, enabled=False))
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """The learner (rsl_rl PPO as used by BeyondMimic, plus the StableMimic gate losses).
+
+    Batch: ``num_envs`` x ``rollout_steps`` samples per iteration, ``epochs`` passes of
+    ``minibatches`` minibatches split along the env axis (time order kept inside a minibatch, as
+    the gate temporal-consistency term needs consecutive steps).
+
+    Readings of the paper's numbers (each alternative is one ``--set`` away; README "Readings"):
+
+    * Entropy 0.05: ``entropy_reduction="mean"`` (default) weights the Gaussian entropy averaged
+      over the 29 action dims; ``"sum"`` is the literal rsl_rl form (summed over dims), which grew
+      the shared std 1.00 -> 1.21 in 28 iterations on the H100 while the paper's curves show it
+      falling.
+    * Gate weights CE 0.1, "transition 4.0", consistency 0.01, alignment 0.01:
+      ``transition_coef_on="gate_ce"`` (default) reads 4.0 as the weight of transition samples in
+      the gate cross-entropy, and ``alignment_coef`` 0.01 weights the transition expert
+      alignment ``||mu_motion - mu_recovery||^2``. ``"alignment"`` is the earlier literal reading:
+      4.0 on the alignment term (which forces the experts to agree; 4 x 18.3 = 73 at iteration 1,
+      far above the surrogate), no transition weighting and ``alignment_coef`` unused.
+
+    Learning rate: adam at ``learning_rate`` adapted every minibatch from the approx KL between
+    the rollout policy and the current one, rsl_rl rule: ``kl > 2 desired_kl -> lr / 1.5``,
+    ``0 < kl < desired_kl / 2 -> lr * 1.5``, clipped to ``[lr_min, lr_max]``
+    (``schedule="fixed"`` keeps it constant). Gradients are clipped to norm ``max_grad_norm``
+    separately for the actor and the critic (``grad_clip="per_network"``; the critic's gradient
+    no longer starves the actor's) or jointly (``"global"``).
+
+    Observations: normalized with running statistics that are warmed up on one rollout before the
+    first update (``normalizer_warmup``), then clipped to ``+-obs_clip`` (training, export and
+    evaluation alike). ``init_std`` 0.5: the initial shared action std (see README, "no
+    learn-to-fall": at 1.0 the action-rate penalty alone exceeds the tracking kernel's maximum).
+    """
+
+    num_envs: int = 4096
+    rollout_steps: int = 24
+    epochs: int = 5
+    minibatches: int = 4
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    value_coef: float = 1.0
+    value_clipped: bool = True
+    entropy_coef: float = 0.05
+    entropy_reduction: str = "mean"   # "mean" over action dims (our reading) or "sum" (literal rsl_rl)
+    learning_rate: float = 1e-3
+    schedule: str = "adaptive"        # "adaptive" (rsl_rl KL rule) or "fixed"
+    desired_kl: float = 0.01
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
+    max_grad_norm: float = 1.0
+    grad_clip: str = "per_network"    # "per_network" (actor and critic apart) or "global"
+    gate_ce_coef: float = 0.1
+    consistency_coef: float = 0.01
+    transition_coef: float = 4.0      # the paper's "transition 4.0" (see transition_coef_on)
+    transition_coef_on: str = "gate_ce"  # "gate_ce" (transition samples' CE weight) or "alignment"
+    alignment_coef: float = 0.01
+    gate_tau: float = 1.0
+    init_std: float = 0.5
+    normalizer_std_eps: float = 1e-4  # added to the running variance (std >= 0.01, as rsl_rl's eps)
+    normalizer_warmup: bool = True    # statistics from one rollout before the first update
+    obs_clip: float = 10.0            # normalized observations clipped to +-obs_clip
+    # Observation normalizer update with the rollout's obs: after the epochs (default: the loss
+    # then normalizes with the statistics the rollout acted with, so the PPO ratio and the approx
+    # KL start at exactly 1 / 0), or before them (brax's order).
+    normalize_before_update: bool = False
+
+    def loss_config(self) -> PPOLossConfig:
+        """The loss coefficients of this config, with the transition reading resolved."""
+        on_ce = self.transition_coef_on == "gate_ce"
+        return PPOLossConfig(
+            entropy_coef=self.entropy_coef,
+            alignment_coef=self.alignment_coef if on_ce else self.transition_coef,
+            clip=self.clip, value_coef=self.value_coef, value_clipped=self.value_clipped,
+            gate_ce_coef=self.gate_ce_coef, consistency_coef=self.consistency_coef,
+            transition_ce_weight=self.transition_coef if on_ce else 1.0,
+            entropy_reduction=self.entropy_reduction, obs_clip=self.obs_clip)
+
+
+@dataclass(frozen=True)
+class PPOLossConfig:
+    """What ``losses.ppo_loss`` reads: the loss coefficients of one ``PPOConfig`` with the
+    transition reading resolved. No defaults on purpose: it is derived
+    (``PPOConfig.loss_config()``), never a second home for the learner's numbers."""
+
+    entropy_coef: float
+    alignment_coef: float             # weight of L_align (transition_coef under the "alignment" reading)
+    clip: float
+    value_coef: float
+    value_clipped: bool
+    gate_ce_coef: float
+    consistency_coef: float
+    transition_ce_weight: float       # c_i of transition samples in the gate cross-entropy
+    entropy_reduction: str            # entropy over the action dims: "sum" (rsl_rl) or "mean"
+    obs_clip: float | None            # normalized observations clipped to +-obs_clip (None: no clip)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: preset, actor kind, motions, env, learner, loop cadence.
+
+    ``preset`` is the method (``moe`` paper / ``mlp`` Single-MLP actor / ``tracking_only``
+    BeyondMimic-style baseline), ``size`` ``full`` (4096 envs) or ``smoke`` (a few-minute CPU run).
+    ``clip_frames`` > 0 truncates every motion clip to its first frames (quick trials and tests).
+    ``checkpoint_every`` 0 saves only at the end of the run (a checkpoint is always written at the
+    last iteration). ``max_nonfinite``: the run stops after this many non-finite (skipped) updates
+    in a row.
+    """
+
+    preset: str = "moe"
+    size: str = "full"
+    actor: str = "moe"
+    iterations: int = 30_000          # rsl_rl BeyondMimic max_iterations
+    checkpoint_every: int = 500
+    log_every: int = 1
+    seed: int = 0
+    motions: tuple[str, ...] = DEFAULT_MOTIONS
+    getup_motions: tuple[str, ...] = DEFAULT_GETUP_MOTIONS
+    clip_frames: int = 0
+    segment_getups: bool = True       # get-up motions -> fall-to-stand segments (motion.segment_getups)
+    devices: int = 1                  # local devices the envs are sharded over (data parallel)
+    keep_checkpoints: int = 5         # newest complete checkpoints kept (0: all); ~360 MB each at 4096 envs
+    max_nonfinite: int = 3            # skipped (non-finite) updates in a row that stop the run
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+
+def make_config(preset: str = "moe", size: str = "full", overrides: list[str] | tuple[str, ...] = (),
+                num_envs: int | None = None, **fields: Any) -> TrainConfig:
+    """Preset config: ``moe`` | ``mlp`` | ``tracking_only``, sized ``full`` | ``smoke``.
+
+    ``num_envs`` replaces the size preset's ``ppo.num_envs``, ``fields`` replace top-level
+    TrainConfig fields (e.g. ``iterations=2``), then ``overrides`` (``"ppo.num_envs=8"``,
+    ``"env.reset.recovery_fraction=0"``) are applied. Validated."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if size not in SIZES:
+        raise ValueError(f"unknown size preset {size!r}; choose one of {', '.join(SIZES)}")
+    env, ppo, actor = EnvConfig(), PPOConfig(), "moe"
+    if preset == "mlp":
+        actor = "mlp"
+    elif preset == "tracking_only":
+        actor = "mlp"
+        env = dataclasses.replace(env, reset=dataclasses.replace(env.reset, recovery_fraction=0.0))
+        ppo = dataclasses.replace(ppo, gate_ce_coef=0.0, consistency_coef=0.0, alignment_coef=0.0,
+                                  transition_coef=0.0)
+    cfg = TrainConfig(preset=preset, size=size, actor=actor, env=env, ppo=ppo)
+    if size == "smoke":
+        cfg = dataclasses.replace(cfg, iterations=3, checkpoint_every=0, log_every=1,
+                                  ppo=dataclasses.replace(cfg.ppo, num_envs=32))
+    if num_envs is not None:
+        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, num_envs=num_envs))
+    if fields:
+        cfg = dataclasses.replace(cfg, **fields)
+    cfg = apply_overrides(cfg, list(overrides))
+    validate_config(cfg)
+    return cfg
+
+
+def validate_config(cfg: TrainConfig) -> None:
+    """Raise ValueError with a clear message for an inconsistent config (before any compile)."""
+    bad = [f"{name} must be a finite number, got {v}" for name, v in _nonfinite_numbers(cfg)]
+    if bad:
+        raise ValueError("; ".join(bad))
+    p = cfg.ppo
+    errs = []
+    if cfg.preset not in PRESETS:
+        errs.append(f"unknown preset {cfg.preset!r}; choose one of {', '.join(PRESETS)}")
+    if cfg.size not in SIZES:
+        errs.append(f"unknown size preset {cfg.size!r}; choose one of {', '.join(SIZES)}")
+    if cfg.actor not in ACTORS:
+        errs.append(f"unknown actor {cfg.actor!r}; choose one of {', '.join(ACTORS)}")
+    for name in ("num_envs", "rollout_steps", "epochs", "minibatches"):
+        if getattr(p, name) < 1:
+            errs.append(f"ppo.{name} must be >= 1, got {getattr(p, name)}")
+    if cfg.devices < 1:
+        errs.append(f"devices must be >= 1, got {cfg.devices}")
+    elif p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % (p.minibatches * cfg.devices):
+        errs.append(f"ppo.num_envs ({p.num_envs}) must be divisible by ppo.minibatches x devices "
+                    f"({p.minibatches} x {cfg.devices}): minibatches split the env axis on every device")
+    if p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % p.minibatches:
+        errs.append(f"ppo.num_envs ({p.num_envs}) must be divisible by ppo.minibatches ({p.minibatches}): "
+                    "minibatches split the env axis")
+    if not 0.0 < p.gamma <= 1.0:
+        errs.append(f"ppo.gamma must be in (0, 1], got {p.gamma}")
+    if not 0.0 <= p.lam <= 1.0:
+        errs.append(f"ppo.lam must be in [0, 1], got {p.lam}")
+    for name in ("clip", "learning_rate", "desired_kl", "lr_min", "lr_max", "max_grad_norm", "gate_tau",
+                 "init_std", "obs_clip"):
+        if not getattr(p, name) > 0.0:
+            errs.append(f"ppo.{name} must be > 0, got {getattr(p, name)}")
+    if p.lr_min > p.lr_max:
+        errs.append(f"ppo.lr_min ({p.lr_min}) must be <= ppo.lr_max ({p.lr_max})")
+    for name in ("value_coef", "entropy_coef", "gate_ce_coef", "consistency_coef", "alignment_coef",
+                 "transition_coef", "normalizer_std_eps"):
+        if getattr(p, name) < 0.0:
+            errs.append(f"ppo.{name} must be >= 0, got {getattr(p, name)}")
+    for name, allowed in (("schedule", ("adaptive", "fixed")), ("entropy_reduction", ("mean", "sum")),
+                          ("grad_clip", ("per_network", "global")), ("transition_coef_on", ("gate_ce", "alignment"))):
+        if getattr(p, name) not in allowed:
+            errs.append(f"ppo.{name} must be one of {', '.join(repr(a) for a in allowed)}, got {getattr(p, name)!r}")
+    if cfg.env.rewards.weight_units not in ("per_second", "per_step"):
+        errs.append(f"env.rewards.weight_units must be 'per_second' or 'per_step', got {cfg.env.rewards.weight_units!r}")
+    if not cfg.env.action_clip > 0.0:
+        errs.append(f"env.action_clip must be > 0, got {cfg.env.action_clip}")
+    if cfg.iterations < 1:
+        errs.append(f"iterations must be >= 1, got {cfg.iterations}")
+    if cfg.checkpoint_every < 0:
+        errs.append(f"checkpoint_every must be >= 0 (0: only at the end), got {cfg.checkpoint_every}")
+    if cfg.keep_checkpoints < 0:
+        errs.append(f"keep_checkpoints must be >= 0 (0: keep all), got {cfg.keep_checkpoints}")
+    if cfg.log_every < 1:
+        errs.append(f"log_every must be >= 1, got {cfg.log_every}")
+    if cfg.max_nonfinite < 1:
+        errs.append(f"max_nonfinite must be >= 1, got {cfg.max_nonfinite}")
+    if cfg.clip_frames < 0 or cfg.clip_frames == 1:
+        errs.append(f"clip_frames must be 0 (keep whole clips) or >= 2, got {cfg.clip_frames}")
+    if not cfg.motions:
+        errs.append("no command motions given")
+    if not cfg.getup_motions:
+        errs.append("no get-up motions given")
+    rf = cfg.env.reset.recovery_fraction
+    if not 0.0 <= rf <= 1.0:
+        errs.append(f"env.reset.recovery_fraction must be in [0, 1], got {rf}")
+    if errs:
+        raise ValueError("; ".join(errs))
+
+
+def _nonfinite_numbers(obj, prefix: str = ""):
+    """``(dotted field name, value)`` of every NaN/Inf float in a nested config (tuples too)."""
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(v):
+            yield from _nonfinite_numbers(v, name + ".")
+        elif isinstance(v, (tuple, list)):
+            for i, x in enumerate(v):
+                if isinstance(x, float) and not math.isfinite(x):
+                    yield f"{name}[{i}]", x
+        elif isinstance(v, float) and not math.isfinite(v):
+            yield name, v
+
+
+def config_to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Inverse of ``config_to_dict`` (lists back to tuples); unknown keys are an error. A config
+    written before get-up segmentation existed (no ``segment_getups`` key) keeps whole clips."""
+    d = dict(d)
+    d.setdefault("segment_getups", False)
+    return _from_dict(TrainConfig(), d, "config")
+
+
+def _from_dict(default, d: dict, where: str):
+    names = {f.name for f in dataclasses.fields(default)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}")
+    kw = {}
+    for k, v in d.items():
+        cur = getattr(default, k)
+        if dataclasses.is_dataclass(cur):
+            kw[k] = _from_dict(cur, v, f"{where}.{k}")
+        elif isinstance(cur, tuple):
+            kw[k] = tuple(v)
+        else:
+            kw[k] = v
+    return dataclasses.replace(default, **kw)
 
 
 def apply_overrides(cfg, overrides: list[str]):
@@ -192,7 +475,3 @@ def _parse(cur, raw, full):
     except ValueError:
         raise ValueError(f"override {full!r}: expected a value like {cur!r}") from None
     raise ValueError(f"override {full!r}: cannot set a field of type {type(cur).__name__}")
-
-
-def to_dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)

@@ -1,10 +1,16 @@
 """The StableMimic G1 environment: pure-functional MJX, one env per call, vmapped by callers.
 
-Data flow of one control step (`step`):
-  action -> joint targets (default + scale * a) -> 4 MJX substeps of 0.005 s
-  -> live command advances one frame; hidden get-up reference advances one frame
-  -> successor-state reward of the active regime (tracking / recovery / transition)
-  -> regime switches and terminations -> gate target -> observation history -> auto-reset.
+The robot is a `robot.RobotSpec` (default `g1.SPEC`), the observation an `obs.ObsLayout`
+(`obs.make_layout(robot, config.history)`), the physics `physics` (MJX, `EnvConfig.physics_impl`).
+
+Step order (`step`, one named phase each, as mjlab documents its step order):
+  1. physics       action -> joint targets (default + scale * a) -> n MJX substeps -> kinematics
+  2. references    live command and hidden get-up reference advance one frame
+  3. terms         Gaussian-kernel terms and pose similarities on the successor state
+  4. regimes       regime switches (tracking / recovery / transition) and terminations
+  5. rewards       the named-term table of `rewards.py` for the regime the action was taken in
+  6. observations  gate target, actor / critic history, info
+  7. reset         auto-reset of ended episodes (inside jit)
 
 Regimes (the paper's names):
   TRACKING    reward lambda_cmd * K_cmd; BeyondMimic terminations.
@@ -31,36 +37,30 @@ from mujoco import mjx
 
 from stablemimic_jax import g1
 from stablemimic_jax import math as M
+from stablemimic_jax import obs as O
+from stablemimic_jax import physics as P
 from stablemimic_jax import rewards as R
 from stablemimic_jax.config import EnvConfig, KernelConfig, RewardConfig
-from stablemimic_jax.motion import MotionLibrary
+from stablemimic_jax.motion import MotionLibrary, ReferenceFrame
+from stablemimic_jax.robot import RobotSpec
 from stablemimic_jax.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
 
 TRACKING, RECOVERY, TRANSITION = R.TRACKING, R.RECOVERY, R.TRANSITION
-REGIME_NAMES = ("tracking", "recovery", "transition")
+REGIME_NAMES = R.REGIME_NAMES
 # Why an episode ended (counted per rollout by the trainer). Tracking failures by cause are
 # BeyondMimic's three terminations; a step can carry several tracking causes at once.
 TERMINATION_CAUSES = ("tracking_anchor_height", "tracking_anchor_ori", "tracking_ee_height",
                       "recovery_timeout", "recovery_success", "time_out", "nonfinite")
 
-# Observation layout (per history frame, oldest frame first in the 884 vector).
-COMMAND_DIM = 64       # ref joint pos 29, ref joint vel 29, ref anchor orientation (6D, robot frame)
-GETUP_DIM = 64         # same layout for the get-up reference; always zero for the actor
-PROPRIO_DIM = 93       # ang vel 3, projected gravity 3, joint pos 29, joint vel 29, last action 29
-FRAME_DIM = COMMAND_DIM + GETUP_DIM + PROPRIO_DIM  # 221
-
-# Critic (privileged, uncorrupted) = 1428:
-CRITIC_LAYOUT = (
-    ("history_with_getup", 4 * FRAME_DIM),  # 884: actor history, get-up slots filled, no noise
-    ("key_bodies", 14 * 36),                # 504: per key body, in the robot anchor frame:
-    # robot pos 3, ori 6D, lin vel 3, ang vel 3 | command ref pos 3, ori 6D, lin vel 3 |
-    # get-up ref pos 3, ori 6D
-    ("floor_contact", 17),                  # 17: each robot collision geom within 1 cm of the floor
-    ("randomization", 6),                   # 6: friction, mean kp scale, mean kd scale, torso COM 3
-    ("regime_and_timers", 17),              # 17: see `_critic_extra`
-)
-CRITIC_DIM = sum(n for _, n in CRITIC_LAYOUT)
-assert CRITIC_DIM == 1428
+# Observation layout of the G1 with the default history (the env's own is `G1Env.layout`):
+# per history frame [command | get-up slots | proprio], oldest frame first; see `obs.py`.
+LAYOUT = O.LAYOUT
+COMMAND_DIM = LAYOUT.group_size("command")  # ref joint pos J, ref joint vel J, ref anchor orientation 6D
+GETUP_DIM = LAYOUT.group_size("getup")      # same layout for the get-up reference; always zero for the actor
+PROPRIO_DIM = LAYOUT.group_size("proprio")  # ang vel 3, projected gravity 3, joint pos J, joint vel J, last action J
+FRAME_DIM = LAYOUT.frame_size               # 221 for the G1
+CRITIC_LAYOUT = LAYOUT.critic_layout        # history_with_getup, key_bodies, floor_contact, randomization, regime_and_timers
+CRITIC_DIM = LAYOUT.critic_size             # 1428 for the G1
 
 
 @struct.dataclass
@@ -68,19 +68,19 @@ class Randomization:
     """Per-env physical randomization, applied to the nominal mjx.Model inside `step`."""
 
     friction: jax.Array      # () floor-contact friction coefficient of every robot geom
-    kp_scale: jax.Array      # (29,)
-    kd_scale: jax.Array      # (29,)
+    kp_scale: jax.Array      # (J,)
+    kd_scale: jax.Array      # (J,)
     torso_com: jax.Array     # (3,) offset of the torso's centre of mass
     mass_scale: jax.Array    # (nbody,)
-    joint_offset: jax.Array  # (29,) default-pose (encoder) offset seen by the actor
+    joint_offset: jax.Array  # (J,) default-pose (encoder) offset seen by the actor
 
 
 @struct.dataclass
 class State:
     data: mjx.Data
-    actor_hist: jax.Array    # (H, 221) corrupted actor frames, get-up slots zero
-    critic_hist: jax.Array   # (H, 221) clean frames with the get-up reference filled in
-    critic_obs: jax.Array    # (1428,)
+    actor_hist: jax.Array    # (H, frame) corrupted actor frames, get-up slots zero
+    critic_hist: jax.Array   # (H, frame) clean frames with the get-up reference filled in
+    critic_obs: jax.Array    # (critic,)
     regime: jax.Array        # () int32
     cmd_clip: jax.Array
     cmd_frame: jax.Array
@@ -91,7 +91,7 @@ class State:
     err_steps: jax.Array     # () int32 consecutive steps with recovery target error
     trans_steps: jax.Array   # () int32 steps into the transition
     recovered_like: jax.Array  # () bool recovery reset already near the command height
-    last_action: jax.Array   # (29,)
+    last_action: jax.Array   # (J,)
     push_countdown: jax.Array  # () int32
     rand: Randomization
     start_library: jax.Array  # () int32 0: command (tracking reset), 1: get-up (recovery reset)
@@ -104,7 +104,7 @@ class State:
 
     @property
     def obs(self) -> jax.Array:
-        """The 884-D actor observation (history flattened oldest first); works batched too."""
+        """The actor observation (history flattened oldest first, 884 for the G1); works batched too."""
         return self.actor_hist.reshape(self.actor_hist.shape[:-2] + (-1,))
 
 
@@ -112,20 +112,25 @@ class G1Env:
     """Pure-functional G1 environment. `reset(rng, sampler)` / `step(state, action, sampler)`."""
 
     def __init__(self, command: MotionLibrary, getup: MotionLibrary, config: EnvConfig = EnvConfig(),
-                 mj_model: mujoco.MjModel | None = None, impl: str = "jax"):
+                 mj_model: mujoco.MjModel | None = None, impl: str | None = None, robot: RobotSpec = g1.SPEC):
+        """``impl``: the MJX implementation ("jax" / "warp"), default ``config.physics_impl``."""
         self.cfg = config
-        self.mj_model = mj_model or mujoco.MjModel.from_xml_path(str(g1.scene_xml()))
-        self.mjx_model = mjx.put_model(self.mj_model, impl=impl)
+        self.robot = robot
+        self.layout = O.make_layout(robot, config.history)
+        self.mj_model = mj_model or robot.mj_model()
+        robot.check_model(self.mj_model)
+        self.impl = impl or getattr(config, "physics_impl", "jax")
+        self.mjx_model = P.put_model(self.mj_model, impl=self.impl)
         self.cmd = command
         self.get = getup
         m = self.mj_model
-        self.dt = g1.CONTROL_DT
+        self.dt = robot.control_dt
         self.n_substeps = int(round(self.dt / m.opt.timestep))
         self.horizon = int(round(config.regime.episode_seconds / self.dt))
-        self.key_body_ids = np.array([m.body(n).id for n in g1.KEY_BODIES])
-        self.anchor_key = g1.KEY_BODIES.index(g1.ANCHOR_BODY)
-        self.ee_keys = np.array([g1.KEY_BODIES.index(n) for n in g1.END_EFFECTORS])
-        self.root_body = m.body(g1.ROOT_BODY).id
+        self.key_body_ids = np.array([m.body(n).id for n in robot.key_bodies])
+        self.anchor_key = robot.anchor_key
+        self.ee_keys = robot.ee_keys
+        self.root_body = m.body(robot.root_body).id
         jr = m.jnt_range[1:]
         mid, half = jr.mean(1), 0.5 * (jr[:, 1] - jr[:, 0])
         soft = config.rewards.soft_joint_limit
@@ -133,47 +138,47 @@ class G1Env:
         self.joint_hi = jnp.asarray(jr[:, 1], jnp.float32)
         self.soft_lo = jnp.asarray(mid - soft * half, jnp.float32)
         self.soft_hi = jnp.asarray(mid + soft * half, jnp.float32)
-        self.floor_geom = m.geom("floor").id
-        self.robot_geoms, self.geom_radius, self.geom_half = robot_geom_extent(m)
-        assert len(self.robot_geoms) == CRITIC_LAYOUT[2][1], "critic layout expects 17 robot geoms"
-        self.torso_body = m.body(g1.ANCHOR_BODY).id
+        self.floor_geom = m.geom(robot.floor_geom).id
+        self.robot_geoms, self.geom_radius, self.geom_half = robot_geom_extent(m, robot.floor_geom)
+        assert len(self.robot_geoms) == self.layout.critic_size_of("floor_contact"), "layout / MJCF geom count"
+        self.torso_body = m.body(robot.anchor_body).id
         rr = config.reset
         fpb = max(1, int(round(rr.bin_seconds * command.fps)))
         self.cmd_bins = BinTable.build(command.offsets, command.lengths, fpb)
         self.get_bins = BinTable.build(getup.offsets, getup.lengths, fpb)
         self.cmd_clip_of_frame = jnp.asarray(np.repeat(np.arange(len(command.lengths)), np.asarray(command.lengths)))
         self.get_clip_of_frame = jnp.asarray(np.repeat(np.arange(len(getup.lengths)), np.asarray(getup.lengths)))
-        self.default_pos = jnp.asarray(g1.DEFAULT_JOINT_POS)
-        self.action_scale = jnp.asarray(g1.ACTION_SCALE)
-        self._data0 = mjx.make_data(self.mjx_model)
+        self.default_pos = jnp.asarray(robot.default_joint_pos)
+        self.action_scale = jnp.asarray(robot.action_scale)
+        self.num_joints = robot.num_joints
+        self._data0 = P.make_data(self.mjx_model)
+        self._noise_scale = self.layout.noise_scale(config.noise)
+        self._actor_mask = self.layout.actor_mask.astype(bool)
         self._check_library(command, "command")
         self._check_library(getup, "get-up")
 
-    @staticmethod
-    def _check_library(lib: MotionLibrary, what: str):
-        if tuple(lib.body_names[i] for i in lib.key_body_ids) != g1.KEY_BODIES:
-            raise ValueError(f"{what} motion library must hold the 14 key bodies {g1.KEY_BODIES}")
-        if abs(lib.fps - 1.0 / g1.CONTROL_DT) > 1e-6:
-            raise ValueError(f"{what} motion library is at {lib.fps} fps; the env needs 50 fps motions")
+    def _check_library(self, lib: MotionLibrary, what: str):
+        r = self.robot
+        if tuple(lib.body_names[i] for i in lib.key_body_ids) != r.key_bodies:
+            raise ValueError(f"{what} motion library must hold the {r.num_key_bodies} key bodies {r.key_bodies}")
+        if lib.joint_pos.shape[-1] != r.num_joints:
+            raise ValueError(f"{what} motion library has {lib.joint_pos.shape[-1]} joints; {r.name} has {r.num_joints}")
+        if abs(lib.fps - r.control_hz) > 1e-6:
+            raise ValueError(f"{what} motion library is at {lib.fps} fps; the env needs {r.control_hz:g} fps motions")
 
     # ------------------------------------------------------------------ sampler
     def init_sampler(self) -> SamplerState:
         return SamplerState.init(self.cmd_bins, self.get_bins)
 
     # ------------------------------------------------------------------ references
-    def _ref(self, lib: MotionLibrary, gidx):
+    def _ref(self, lib: MotionLibrary, gidx) -> ReferenceFrame:
         """Key-body reference frame at a global frame index of `lib`."""
-        kb = jnp.asarray(lib.key_body_ids)
-        return dict(
-            joint_pos=lib.joint_pos[gidx], joint_vel=lib.joint_vel[gidx],
-            pos=lib.body_pos_w[gidx][kb], quat=lib.body_quat_w[gidx][kb],
-            lin_vel=lib.body_lin_vel_w[gidx][kb], ang_vel=lib.body_ang_vel_w[gidx][kb])
+        return lib.reference(gidx)
 
-    def _cmd_ref(self, state_clip, frame, align_xy):
+    def _cmd_ref(self, state_clip, frame, align_xy) -> ReferenceFrame:
         g = self.cmd.offsets[state_clip] + frame
         r = self._ref(self.cmd, g)
-        r["pos"] = r["pos"] + jnp.concatenate([align_xy, jnp.zeros(1)])
-        return r
+        return r.replace(pos=r["pos"] + jnp.concatenate([align_xy, jnp.zeros(1)]))
 
     def _get_ref(self, clip, frame):
         return self._ref(self.get, self.get.offsets[clip] + frame)
@@ -187,20 +192,20 @@ class G1Env:
     # ------------------------------------------------------------------ randomization
     def _sample_randomization(self, rng) -> Randomization:
         rc = self.cfg.randomization
-        nb = self.mj_model.nbody
+        nb, nj = self.mj_model.nbody, self.num_joints
         if not rc.enabled:
             return Randomization(jnp.asarray(self.mj_model.geom_friction[self.robot_geoms[0], 0]),
-                                 jnp.ones(29), jnp.ones(29), jnp.zeros(3), jnp.ones(nb), jnp.zeros(29))
+                                 jnp.ones(nj), jnp.ones(nj), jnp.zeros(3), jnp.ones(nb), jnp.zeros(nj))
         k = jax.random.split(rng, 6)
         u = lambda key, lo, hi, shape=(): jax.random.uniform(key, shape, minval=lo, maxval=hi)
         com = jnp.asarray(rc.torso_com)
         return Randomization(
             friction=u(k[0], *rc.friction),
-            kp_scale=u(k[1], *rc.kp_scale, (29,)),
-            kd_scale=u(k[2], *rc.kd_scale, (29,)),
+            kp_scale=u(k[1], *rc.kp_scale, (nj,)),
+            kd_scale=u(k[2], *rc.kd_scale, (nj,)),
             torso_com=u(k[3], -com, com, (3,)),
             mass_scale=u(k[4], *rc.link_mass_scale, (nb,)).at[0].set(1.0),
-            joint_offset=u(k[5], -rc.joint_offset, rc.joint_offset, (29,)))
+            joint_offset=u(k[5], -rc.joint_offset, rc.joint_offset, (nj,)))
 
     def model_for(self, rand: Randomization) -> mjx.Model:
         """The per-env randomized model (vmapped over envs by the caller's vmap)."""
@@ -223,15 +228,17 @@ class G1Env:
         """State from a reference frame, perturbed by the recovery-reset table."""
         rr = self.cfg.reset
         k = jax.random.split(rng, 5)
+        r0 = self.robot.root_key
         u = lambda key, lim: jax.random.uniform(key, jnp.shape(lim), minval=-jnp.asarray(lim),
                                                 maxval=jnp.asarray(lim))
-        root_pos = ref["pos"][0] + u(k[0], jnp.array([rr.pos_xy, rr.pos_xy, rr.pos_z]))
+        root_pos = ref["pos"][r0] + u(k[0], jnp.array([rr.pos_xy, rr.pos_xy, rr.pos_z]))
         d_rpy = u(k[1], jnp.array([rr.roll_pitch, rr.roll_pitch, rr.yaw]))
-        root_quat = M.normalize(M.quat_mul(M.quat_from_euler(d_rpy[0], d_rpy[1], d_rpy[2]), ref["quat"][0]))
-        lin = ref["lin_vel"][0] + u(k[2], jnp.array([rr.lin_vel_xy, rr.lin_vel_xy, rr.lin_vel_z]))
-        ang_w = ref["ang_vel"][0] + u(k[3], jnp.array([rr.ang_vel_roll_pitch, rr.ang_vel_roll_pitch,
+        root_quat = M.normalize(M.quat_mul(M.quat_from_euler(d_rpy[0], d_rpy[1], d_rpy[2]), ref["quat"][r0]))
+        lin = ref["lin_vel"][r0] + u(k[2], jnp.array([rr.lin_vel_xy, rr.lin_vel_xy, rr.lin_vel_z]))
+        ang_w = ref["ang_vel"][r0] + u(k[3], jnp.array([rr.ang_vel_roll_pitch, rr.ang_vel_roll_pitch,
                                                         rr.ang_vel_yaw]))
-        noise = u(k[4], jnp.full(29, rr.joint_noise)) if rr.joint_noise_enabled else jnp.zeros(29)
+        nj = self.num_joints
+        noise = u(k[4], jnp.full(nj, rr.joint_noise)) if rr.joint_noise_enabled else jnp.zeros(nj)
         joints = jnp.clip(ref["joint_pos"] + noise, self.joint_lo, self.joint_hi)
         qpos = jnp.concatenate([root_pos, root_quat, joints])
         qvel = jnp.concatenate([lin, M.quat_rotate_inv(root_quat, ang_w), ref["joint_vel"]])
@@ -239,7 +246,7 @@ class G1Env:
 
     def _lift_above_floor(self, model, data):
         """A reset never starts inside the floor: lift the root so the lowest point is >= margin."""
-        data = mjx.kinematics(model, data)
+        data = P.kinematics(model, data)
         low = jnp.min(self._geom_lowest_z(data))
         dz = jnp.maximum(0.0, self.cfg.reset.floor_margin - low)
         # A vertical root shift moves every frame by dz: shift the kinematics instead of redoing it.
@@ -249,8 +256,7 @@ class G1Env:
         data = data.replace(qpos=data.qpos.at[2].add(dz), xpos=data.xpos.at[1:, 2].add(dz),
                             xipos=data.xipos.at[1:, 2].add(dz), geom_xpos=data.geom_xpos.at[g, 2].add(dz),
                             site_xpos=up(data.site_xpos), xanchor=up(data.xanchor))
-        data = mjx.com_pos(model, data)
-        return mjx.com_vel(model, data)
+        return P.com(model, data)
 
     def _geom_lowest_z(self, data):
         """Lowest world z of each robot collision geom (spheres and capsules)."""
@@ -289,23 +295,24 @@ class G1Env:
         # re-alignment does).
         anchor_xy = data.xpos[self.torso_body, :2]
         align = jnp.where(is_recovery, anchor_xy - cmd_raw["pos"][self.anchor_key, :2], jnp.zeros(2))
-        recovered_like = is_recovery & (data.qpos[2] >= cfg.regime.recovered_like_height * cmd_raw["pos"][0, 2])
+        recovered_like = is_recovery & (data.qpos[2] >= cfg.regime.recovered_like_height * cmd_raw["pos"][self.robot.root_key, 2])
         regime = jnp.where(is_recovery, RECOVERY, TRACKING).astype(jnp.int32)
         push = self._push_countdown(ks[5])
         zero = jnp.zeros((), jnp.int32)
+        lay = self.layout
         state = State(
-            data=data, actor_hist=jnp.zeros((cfg.history, FRAME_DIM)),
-            critic_hist=jnp.zeros((cfg.history, FRAME_DIM)), critic_obs=jnp.zeros(CRITIC_DIM),
+            data=data, actor_hist=jnp.zeros((lay.history, lay.frame_size)),
+            critic_hist=jnp.zeros((lay.history, lay.frame_size)), critic_obs=jnp.zeros(lay.critic_size),
             regime=regime, cmd_clip=cmd_clip, cmd_frame=cmd_frame, get_clip=get_clip,
             get_frame=get_frame, align_xy=align, steps=zero, err_steps=zero, trans_steps=zero,
-            recovered_like=recovered_like, last_action=jnp.zeros(29), push_countdown=push, rand=rand,
+            recovered_like=recovered_like, last_action=jnp.zeros(self.num_joints), push_countdown=push, rand=rand,
             start_library=is_recovery.astype(jnp.int32),
             ep_return=jnp.zeros(()), rng=ks[6], reward=jnp.zeros(()), done=jnp.zeros(()),
             truncation=jnp.zeros(()), info=self._empty_info())
         frame_a, frame_c, crit = self._observe(state, ks[7])
         # The history starts filled with the first frame (no zero padding the robot never sees).
         state = state.replace(
-            actor_hist=jnp.tile(frame_a, (cfg.history, 1)), critic_hist=jnp.tile(frame_c, (cfg.history, 1)))
+            actor_hist=jnp.tile(frame_a, (lay.history, 1)), critic_hist=jnp.tile(frame_c, (lay.history, 1)))
         return state.replace(critic_obs=self._critic_obs(state, crit))
 
     def _push_countdown(self, rng):
@@ -321,25 +328,21 @@ class G1Env:
         cmd_feat = command_features(cmd, view, self.anchor_key)
         get_feat = command_features(get, view, self.anchor_key)
         prop = proprio_features(view, state.last_action, self.default_pos)
-        clean = jnp.concatenate([cmd_feat, jnp.zeros(GETUP_DIM), prop])
+        groups = {"command": cmd_feat, "getup": get_feat, "proprio": prop}
+        critic_frame = self.layout.frame(groups)
+        clean = jnp.where(self._actor_mask, critic_frame, 0.0)  # the actor's hidden blocks are exact zeros
         noisy = clean + self._noise(rng) + self._encoder_offset(state.rand)
-        critic_frame = jnp.concatenate([cmd_feat, get_feat, prop])
         return noisy, critic_frame, (view, cmd, get)
 
     def _encoder_offset(self, rand: Randomization):
-        o = jnp.zeros(FRAME_DIM)
-        start = COMMAND_DIM + GETUP_DIM + 6
-        return o.at[start:start + 29].set(rand.joint_offset)
+        o = jnp.zeros(self.layout.frame_size)
+        return o.at[self.layout.frame_slice("joint_pos_minus_default")].set(rand.joint_offset)
 
     def _noise(self, rng):
-        nc = self.cfg.noise
-        if not nc.enabled:
-            return jnp.zeros(FRAME_DIM)
-        scale = jnp.concatenate([
-            jnp.zeros(58), jnp.full(6, nc.anchor_ori), jnp.zeros(GETUP_DIM),
-            jnp.full(3, nc.ang_vel), jnp.full(3, nc.gravity), jnp.full(29, nc.joint_pos),
-            jnp.full(29, nc.joint_vel), jnp.zeros(29)])
-        return scale * jax.random.uniform(rng, (FRAME_DIM,), minval=-1.0, maxval=1.0)
+        n = self.layout.frame_size
+        if not self.cfg.noise.enabled:
+            return jnp.zeros(n)
+        return jnp.asarray(self._noise_scale) * jax.random.uniform(rng, (n,), minval=-1.0, maxval=1.0)
 
     def _critic_obs(self, state: State, crit) -> jax.Array:
         view, cmd, get = crit
@@ -348,18 +351,20 @@ class G1Env:
         r = state.rand
         rand = jnp.concatenate([r.friction[None], jnp.mean(r.kp_scale)[None], jnp.mean(r.kd_scale)[None],
                                 r.torso_com])
-        return jnp.concatenate([state.critic_hist.reshape(-1), bodies, contact, rand,
-                                self._critic_extra(state, view, cmd, get)])
+        out = jnp.concatenate([state.critic_hist.reshape(-1), bodies, contact, rand,
+                               self._critic_extra(state, view, cmd, get)])
+        assert out.shape == (self.layout.critic_size,), (out.shape, self.layout.critic_layout)
+        return out
 
     def _critic_extra(self, state: State, view, cmd, get):
-        """17 = base lin vel (pelvis frame) 3, root height 1, command anchor pos in anchor frame 3,
-        get-up anchor pos in anchor frame 3, regime one-hot 3, transition alpha 1, recovery error
+        """`obs.REGIME_AND_TIMER_FEATURES` (17) = base lin vel (pelvis frame) 3, root height 1, command anchor pos in anchor frame 3,
+        get-up anchor pos in anchor frame 3, regime one-hot (3 regimes), transition alpha 1, recovery error
         timer 1, get-up phase 1, command phase 1."""
         a = self.anchor_key
         base_lin = M.quat_rotate_inv(view["root_quat"], view["root_lin_vel"])
         cmd_pos = M.quat_rotate_inv(view["quat"][a], cmd["pos"][a] - view["pos"][a])
         get_pos = M.quat_rotate_inv(view["quat"][a], get["pos"][a] - view["pos"][a])
-        onehot = jax.nn.one_hot(state.regime, 3)
+        onehot = jax.nn.one_hot(state.regime, len(REGIME_NAMES))
         alpha = self._alpha(state)[None]
         err = (state.err_steps * self.dt / self.cfg.regime.recovery_timeout_s)[None]
         get_phase = (state.get_frame / jnp.maximum(self.get.lengths[state.get_clip] - 1, 1))[None]
@@ -378,15 +383,25 @@ class G1Env:
     # ------------------------------------------------------------------ step
     def step(self, state: State, action: jax.Array, sampler: SamplerState | None = None,
              reset_state: State | None = None) -> State:
-        """One 50 Hz control step with auto-reset.
+        """One control step with auto-reset: the named phases of the module docstring.
 
         `reset_state`: an episode that ends is replaced by this state; by default a fresh
         `reset` is computed inside the step (under vmap it is then computed for every env on
         every step). The trainer passes one pre-computed reset per env for the whole rollout
         (a reset pool), which removes that cost from the step.
         """
-        cfg = self.cfg
         rng, k_push, k_obs, k_reset, k_cd = jax.random.split(state.rng, 5)
+        data, action, push_countdown = self._physics(state, action, k_push, k_cd)
+        ref = self._references(state, data)
+        kern = self._terms(ref)
+        reg = self._regimes(state, data, ref, kern)
+        reward, terms = self._rewards(state, data, action, kern, reg)
+        nxt, info = self._observations(state, data, action, push_countdown, ref, kern, reg, reward, terms, k_obs)
+        return self._reset_done(nxt, info, reward, reg, rng, k_reset, sampler, reset_state)
+
+    def _physics(self, state: State, action, k_push, k_cd):
+        """Push (domain randomization), clipped action -> PD targets, the substeps, kinematics."""
+        cfg = self.cfg
         model = self.model_for(state.rand)
         data = state.data
         # Pushes during tracking (domain randomization): set a random root velocity change.
@@ -403,38 +418,43 @@ class G1Env:
             push_countdown = state.push_countdown
         action = jnp.clip(action, -cfg.action_clip, cfg.action_clip)
         data = data.replace(ctrl=self.default_pos + self.action_scale * action)
+        data = P.step(model, data, self.n_substeps)
+        data = P.positions_and_velocities(model, data)  # xpos/cvel of the new state, as the evaluator
+        return data, action, push_countdown
 
-        def substep(d, _):
-            return mjx.step(model, d), None
-
-        data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
-        data = positions_and_velocities(model, data)  # xpos/cvel of the new state, as the evaluator
-
-        # The live command and the hidden get-up reference both advance; rewards are computed on
-        # the successor state against the references at the new frame (successor-state reward).
+    def _references(self, state: State, data) -> dict:
+        """The live command and the hidden get-up reference both advance one frame; rewards are
+        computed on the successor state against the references at the new frame."""
         cmd_len = self.cmd.lengths[state.cmd_clip]
         get_len = self.get.lengths[state.get_clip]
         cmd_frame = jnp.minimum(state.cmd_frame + 1, cmd_len - 1)
         get_frame = jnp.minimum(state.get_frame + 1, get_len - 1)
-        view = self.robot_view(data)
-        cmd = self._cmd_ref(state.cmd_clip, cmd_frame, state.align_xy)
-        get = self._get_ref(state.get_clip, get_frame)
-        get_last = self._get_ref(state.get_clip, get_len - 1)
-        kc = cfg.rewards.kernel
-        k_cmd, cmd_terms = tracking_kernel(view, cmd, kc, self.anchor_key, height_only=False)
-        k_get, get_terms = tracking_kernel(view, get, kc, self.anchor_key, height_only=True)
-        _, term_terms = tracking_kernel(view, get_last, kc, self.anchor_key, height_only=True)
+        return dict(cmd_len=cmd_len, cmd_frame=cmd_frame, get_frame=get_frame, view=self.robot_view(data),
+                    cmd=self._cmd_ref(state.cmd_clip, cmd_frame, state.align_xy),
+                    get=self._get_ref(state.get_clip, get_frame),
+                    get_last=self._get_ref(state.get_clip, get_len - 1))
+
+    def _terms(self, ref: dict) -> dict:
+        """Kernel similarities to the command, the get-up reference and the get-up's last frame."""
+        kc = self.cfg.rewards.kernel
+        view = ref["view"]
+        k_cmd, cmd_terms = tracking_kernel(view, ref["cmd"], kc, self.anchor_key, height_only=False)
+        k_get, get_terms = tracking_kernel(view, ref["get"], kc, self.anchor_key, height_only=True)
+        _, term_terms = tracking_kernel(view, ref["get_last"], kc, self.anchor_key, height_only=True)
         # Target error and terminal similarity judge the pose only: with both robot and reference
         # still, the velocity families alone would score 0.4 and hide a robot lying motionless.
-        s_get = pose_similarity(get_terms, kc)
-        s_term = pose_similarity(term_terms, kc)
+        return dict(k_cmd=k_cmd, cmd_terms=cmd_terms, k_get=k_get,
+                    s_get=pose_similarity(get_terms, kc), s_term=pose_similarity(term_terms, kc))
 
-        # ---- regime switches
+    def _regimes(self, state: State, data, ref: dict, kern: dict) -> dict:
+        """Regime switches, then terminations (BeyondMimic's, in the tracking regime only)."""
+        cfg = self.cfg
+        view, cmd = ref["view"], ref["cmd"]
         regime = state.regime
         in_rec, in_trans, in_track = regime == RECOVERY, regime == TRANSITION, regime == TRACKING
-        err_steps = jnp.where(in_rec & (s_get < cfg.regime.recovery_error_similarity), state.err_steps + 1, 0)
+        err_steps = jnp.where(in_rec & (kern["s_get"] < cfg.regime.recovery_error_similarity), state.err_steps + 1, 0)
         recovery_failed = in_rec & (err_steps * self.dt >= cfg.regime.recovery_timeout_s)
-        recovered = in_rec & (s_term >= cfg.regime.terminal_similarity) & ~recovery_failed
+        recovered = in_rec & (kern["s_term"] >= cfg.regime.terminal_similarity) & ~recovery_failed
         # Transition start: re-align the command horizontally to the recovered pose.
         new_align = jnp.where(recovered, view["pos"][self.anchor_key, :2] - (cmd["pos"][self.anchor_key, :2]
                                                                            - state.align_xy), state.align_xy)
@@ -442,7 +462,6 @@ class G1Env:
         trans_done = in_trans & (trans_steps * self.dt >= cfg.regime.transition_seconds)
         new_regime = jnp.where(recovered, TRANSITION, jnp.where(trans_done, TRACKING, regime)).astype(jnp.int32)
 
-        # ---- tracking terminations (BeyondMimic), only in the tracking regime
         a = self.anchor_key
         rel_ref = relative_ref_positions(view, cmd, a)
         rg = cfg.regime
@@ -455,68 +474,76 @@ class G1Env:
         nan = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
         failed = tracking_failed | recovery_failed | nan
         steps = state.steps + 1
-        timeout = (steps >= self.horizon) | (cmd_frame >= cmd_len - 1)
+        timeout = (steps >= self.horizon) | (ref["cmd_frame"] >= ref["cmd_len"] - 1)
         done = failed | timeout
         truncation = timeout & ~failed
+        return dict(err_steps=err_steps, recovery_failed=recovery_failed, recovered=recovered, new_align=new_align,
+                    trans_steps=trans_steps, new_regime=new_regime, in_track=in_track, bad_h=bad_h,
+                    bad_ori=bad_ori, bad_ee=bad_ee, tracking_failed=tracking_failed, nan=nan, failed=failed,
+                    steps=steps, done=done, truncation=truncation)
 
-        # ---- reward: the named-term table of `rewards.py` (per-second weights x dt)
-        rc = cfg.rewards
+    def _rewards(self, state: State, data, action, kern: dict, reg: dict):
+        """The named-term table of `rewards.py` (per-second weights x dt); zero on a non-finite state."""
         ctx = R.RewardContext(
-            regime=regime, alpha=self._transition_alpha(trans_steps), k_cmd=k_cmd, k_get=k_get,
-            action=action, last_action=state.last_action, joint_pos=data.qpos[7:], soft_lo=self.soft_lo,
-            soft_hi=self.soft_hi, self_contacts=self._self_collisions(data),
-            joint_power=jnp.sum(jnp.abs(data.actuator_force * data.qvel[6:])), recovered=recovered)
-        reward, terms = R.compute(ctx, rc, self.dt)
-        reward = jnp.where(nan, 0.0, reward)
-        terms = {k: jnp.where(nan, 0.0, v) for k, v in terms.items()}
-        task = terms["tracking"] + terms["recovery"] + terms["transition"]
-        causes = dict(tracking_anchor_height=in_track & bad_h, tracking_anchor_ori=in_track & bad_ori,
-                      tracking_ee_height=in_track & bad_ee, recovery_timeout=recovery_failed & ~nan,
-                      recovery_success=recovered, time_out=truncation, nonfinite=nan)
-        # Failure-adaptive sampler: the phase bin this step is in (get-up bins while recovering,
-        # command bins otherwise), so a failure is credited to the bin where it happened.
-        in_get_lib = regime == RECOVERY
-        sampler_bin = jnp.where(in_get_lib, self.get_bins.frame_bin[self.get.offsets[state.get_clip] + get_frame],
-                                self.cmd_bins.frame_bin[self.cmd.offsets[state.cmd_clip] + cmd_frame])
+            regime=state.regime, alpha=self._transition_alpha(reg["trans_steps"]), k_cmd=kern["k_cmd"],
+            k_get=kern["k_get"], action=action, last_action=state.last_action, joint_pos=data.qpos[7:],
+            soft_lo=self.soft_lo, soft_hi=self.soft_hi, self_contacts=self._self_collisions(data),
+            joint_power=jnp.sum(jnp.abs(data.actuator_force * data.qvel[6:])), recovered=reg["recovered"])
+        reward, terms = R.compute(ctx, self.cfg.rewards, self.dt)
+        nan = reg["nan"]
+        return jnp.where(nan, 0.0, reward), {k: jnp.where(nan, 0.0, v) for k, v in terms.items()}
 
-        # ---- gate target y_t of this sample (obs_t was observed in the pre-step regime);
-        # privileged, exposed in info only.
+    def _observations(self, state: State, data, action, push_countdown, ref: dict, kern: dict, reg: dict,
+                      reward, terms: dict, k_obs):
+        """The successor state, its actor / critic history and the step's info."""
+        # Gate target y_t of this sample (obs_t was observed in the pre-step regime); privileged,
+        # exposed in info only.
         gate_target = gate_target_of(state.regime, self._alpha(state), state.recovered_like)
-        nxt = state.replace(data=data, regime=new_regime, cmd_frame=cmd_frame, get_frame=get_frame,
-                            align_xy=new_align, steps=steps, err_steps=err_steps, trans_steps=trans_steps,
-                            last_action=action, push_countdown=push_countdown)
-
-        # ---- observation history
+        nxt = state.replace(data=data, regime=reg["new_regime"], cmd_frame=ref["cmd_frame"],
+                            get_frame=ref["get_frame"], align_xy=reg["new_align"], steps=reg["steps"],
+                            err_steps=reg["err_steps"], trans_steps=reg["trans_steps"], last_action=action,
+                            push_countdown=push_countdown)
         frame_a, frame_c, crit = self._observe(nxt, k_obs)
         nxt = nxt.replace(actor_hist=jnp.concatenate([state.actor_hist[1:], frame_a[None]]),
                           critic_hist=jnp.concatenate([state.critic_hist[1:], frame_c[None]]))
         nxt = nxt.replace(critic_obs=self._critic_obs(nxt, crit))
-        ep_return = state.ep_return + reward
+        in_track, nan = reg["in_track"], reg["nan"]
+        causes = dict(tracking_anchor_height=in_track & reg["bad_h"], tracking_anchor_ori=in_track & reg["bad_ori"],
+                      tracking_ee_height=in_track & reg["bad_ee"], recovery_timeout=reg["recovery_failed"] & ~nan,
+                      recovery_success=reg["recovered"], time_out=reg["truncation"], nonfinite=nan)
+        # Failure-adaptive sampler: the phase bin this step is in (get-up bins while recovering,
+        # command bins otherwise), so a failure is credited to the bin where it happened.
+        in_get_lib = state.regime == RECOVERY
+        sampler_bin = jnp.where(
+            in_get_lib, self.get_bins.frame_bin[self.get.offsets[state.get_clip] + ref["get_frame"]],
+            self.cmd_bins.frame_bin[self.cmd.offsets[state.cmd_clip] + ref["cmd_frame"]])
         info = dict(
-            reward_task=task, k_cmd=k_cmd, k_get=k_get, s_term=s_term,
-            reward_terms=terms, termination=causes, sampler_library=in_get_lib.astype(jnp.int32),
-            sampler_bin=sampler_bin.astype(jnp.int32),
-            **{f"k_{n}": v for n, v in cmd_terms.items()},
+            reward_task=sum(terms[n] for n in R.TASK_TERMS), k_cmd=kern["k_cmd"], k_get=kern["k_get"],
+            s_term=kern["s_term"], reward_terms=terms, termination=causes,
+            sampler_library=in_get_lib.astype(jnp.int32), sampler_bin=sampler_bin.astype(jnp.int32),
+            **{f"k_{n}": v for n, v in kern["cmd_terms"].items()},
             gate_target=gate_target, regime=state.regime, is_transition=(state.regime == TRANSITION),
-            recovered=recovered, recovery_failed=recovery_failed, tracking_failed=tracking_failed,
-            failed=failed, timeout=truncation, episode_length=steps, episode_return=ep_return,
+            recovered=reg["recovered"], recovery_failed=reg["recovery_failed"],
+            tracking_failed=reg["tracking_failed"], failed=reg["failed"], timeout=reg["truncation"],
+            episode_length=reg["steps"], episode_return=state.ep_return + reward,
             start_library=state.start_library,
             # the successor's critic obs before any auto-reset: a time-out bootstraps from it
             final_critic_obs=nxt.critic_obs)
+        return nxt, info
 
-        # ---- auto-reset: one lax.scan rollout never leaves jit
-        # (A pooled reset gets this step's key, so reusing a pool entry does not replay its noise.)
+    def _reset_done(self, nxt: State, info: dict, reward, reg: dict, rng, k_reset, sampler, reset_state):
+        """Auto-reset: one lax.scan rollout never leaves jit. (A pooled reset gets this step's key,
+        so reusing a pool entry does not replay its noise.)"""
+        done, truncation = reg["done"], reg["truncation"]
         fresh = self.reset(k_reset, sampler) if reset_state is None else reset_state.replace(rng=k_reset)
         nxt = nxt.replace(rng=rng, reward=reward, done=done.astype(jnp.float32),
-                          truncation=truncation.astype(jnp.float32), ep_return=ep_return, info=info)
+                          truncation=truncation.astype(jnp.float32), ep_return=info["episode_return"], info=info)
         out = jax.tree.map(lambda r, s: jnp.where(done, r, s), fresh.replace(info=info), nxt)
         return out.replace(reward=reward, done=done.astype(jnp.float32),
                            truncation=truncation.astype(jnp.float32))
 
     def _self_collisions(self, data) -> jax.Array:
-        c = data._impl.contact
-        is_self = (c.geom[:, 0] != self.floor_geom) & (c.geom[:, 1] != self.floor_geom)
-        return jnp.sum((is_self & (c.dist < 0.0)).astype(jnp.float32))
+        return P.self_contact_count(data, self.floor_geom)
 
     def _empty_info(self) -> dict:
         """Info with the same structure `step` writes (so states stack in lax.scan)."""
@@ -527,17 +554,17 @@ class G1Env:
                     **terms, gate_target=jnp.array([1.0, 0.0]), regime=i,
                     is_transition=b, recovered=b, recovery_failed=b, tracking_failed=b, failed=b, timeout=b,
                     episode_length=i, episode_return=f, start_library=i,
-                    final_critic_obs=jnp.zeros(CRITIC_DIM))
+                    final_critic_obs=jnp.zeros(self.layout.critic_size))
 
 
 # ====================================================================== shared pure functions
 KERNEL_TERMS = ("root_pos", "root_ori", "body_pos", "body_ori", "body_lin_vel", "body_ang_vel")
 
 
-def robot_geom_extent(m: mujoco.MjModel):
+def robot_geom_extent(m: mujoco.MjModel, floor_name: str = "floor"):
     """Robot collision geoms (all but the floor) with each one's radius and capsule half-length
     (0 for spheres): the inputs of `lowest_geom_z`."""
-    floor = m.geom("floor").id
+    floor = m.geom(floor_name).id
     geoms = np.array([g for g in range(m.ngeom) if g != floor])
     half = np.where(m.geom_type[geoms] == int(mujoco.mjtGeom.mjGEOM_CAPSULE), m.geom_size[geoms, 1], 0.0)
     return geoms, m.geom_size[geoms, 0].astype(np.float32), half.astype(np.float32)
@@ -549,12 +576,7 @@ def lowest_geom_z(center_z, zaxis_z, radius, half_length):
     return center_z - radius - half_length * abs(zaxis_z)
 
 
-def positions_and_velocities(model, data):
-    """Body poses and velocities of the current (qpos, qvel): MuJoCo's mj_kinematics, mj_comPos,
-    mj_comVel. Called after the substeps so observations describe the successor state."""
-    data = mjx.kinematics(model, data)
-    data = mjx.com_pos(model, data)
-    return mjx.com_vel(model, data)
+positions_and_velocities = P.positions_and_velocities  # (re-exported: the env's post-substep kinematics)
 
 
 def robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, key_body_ids, root_body) -> dict:
@@ -571,13 +593,15 @@ def robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, key_body_ids, root_bo
 
 
 def command_features(ref: dict, view: dict, anchor: int) -> jax.Array:
-    """64 = ref joint pos 29, ref joint vel 29, ref anchor orientation in the robot anchor frame (6D)."""
+    """Command block (64 for the G1) = ref joint pos J, ref joint vel J, ref anchor orientation in the
+    robot anchor frame (6D)."""
     rel = M.quat_mul(M.quat_conj(view["quat"][anchor]), ref["quat"][anchor])
     return jnp.concatenate([ref["joint_pos"], ref["joint_vel"], M.rot6d(rel)])
 
 
 def proprio_features(view: dict, last_action, default_pos) -> jax.Array:
-    """93 = base ang vel 3, projected gravity 3, joint pos - default 29, joint vel 29, last action 29."""
+    """Proprio block (93 for the G1) = base ang vel 3, projected gravity 3, joint pos - default J,
+    joint vel J, last action J."""
     return jnp.concatenate([view["root_ang_vel_b"], M.projected_gravity(view["root_quat"]),
                             view["joint_pos"] - default_pos, view["joint_vel"], last_action])
 
@@ -595,7 +619,7 @@ def relative_ref_quats(view: dict, ref: dict, anchor: int):
 
 
 def kernel_errors(view: dict, ref: dict, anchor: int, height_only: bool) -> dict:
-    """The six error families (squared; body families averaged over the 14 key bodies)."""
+    """The six error families (squared; body families averaged over the key bodies)."""
     dp = ref["pos"][anchor] - view["pos"][anchor]
     root_pos = jnp.square(dp[2]) if height_only else jnp.sum(jnp.square(dp))
     root_ori = jnp.square(M.quat_error_angle(ref["quat"][anchor], view["quat"][anchor]))
@@ -633,7 +657,7 @@ def task_reward(regime, alpha, k_cmd, k_get, rc: RewardConfig):
     """Per-second task rate of the regime the action was taken in (the three task terms of the
     `rewards` table, unscaled by dt): tracking lambda_cmd K_cmd; recovery lambda_get K_get
     (command term zero); transition alpha_t lambda_trans K_cmd."""
-    z = jnp.zeros(29)
+    z = jnp.zeros(())  # the task terms read only the regime, alpha and kernels
     ctx = R.RewardContext(regime=regime, alpha=alpha, k_cmd=k_cmd, k_get=k_get, action=z, last_action=z,
                           joint_pos=z, soft_lo=z, soft_hi=z, self_contacts=jnp.zeros(()),
                           joint_power=jnp.zeros(()), recovered=jnp.zeros((), bool))
@@ -649,7 +673,7 @@ def gate_target_of(regime, alpha, recovered_like):
 
 
 def critic_body_features(view: dict, cmd: dict, get: dict, anchor: int) -> jax.Array:
-    """14 x 36 key-body features in the robot anchor frame (see CRITIC_LAYOUT)."""
+    """Key bodies x 36 features in the robot anchor frame (`obs.KEY_BODY_FEATURES`)."""
     qa = view["quat"][anchor]
     pa = view["pos"][anchor]
     to_a = lambda v: M.quat_rotate_inv(qa[None], v)

@@ -2,7 +2,8 @@
 
 Closed loop (``Runner``), matched to training (``env.G1Env`` with ``EnvConfig().eval()``):
 
-* the same ``robots/g1/scene.xml`` model; physics dt 0.005 s, 4 substeps per 50 Hz control step;
+* the same robot (``g1.SPEC``: ``robots/g1/scene.xml``; physics dt 0.005 s, 4 substeps per 50 Hz
+  control step), stepped with the C-MuJoCo functions of ``physics``;
 * deterministic actions (the policy mean) from the deployed actor as it is: the exported ONNX
   graph clips the normalized observation to +-``obs_clip`` and the action mean to
   +-``action_clip`` (``export``; a checkpoint evaluated directly gets the same clips from its
@@ -107,15 +108,23 @@ import numpy as np
 from stablemimic_jax import env as E
 from stablemimic_jax import g1
 from stablemimic_jax import networks as N
+from stablemimic_jax import paths
+from stablemimic_jax import physics as P
 from stablemimic_jax.config import ResetConfig
+from stablemimic_jax.motion import ReferenceFrame
+from stablemimic_jax.obs import ObsLayout, make_layout
+from stablemimic_jax.robot import RobotSpec
 from stablemimic_jax.export import (ACTION_CLIP, OBS_CLIP, PolicyFileError, actor_params_of, checkpoint_clips,
                                     inspect_onnx, kind_of, normalizer_mean_std)
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_MOTIONS = REPO / "motions" / "dance_default.csv"
+REPO = paths.REPO_ROOT
+DEFAULT_MOTIONS = Path(paths.DEFAULT_MOTIONS[0])
 DISTURBANCES_FILE = REPO / "experiments" / "disturbances.json"
 
-DT = g1.CONTROL_DT
+ROBOT = g1.SPEC  # the robot of the protocol (the Runner takes another)
+DT = ROBOT.control_dt
+SIM_DT = ROBOT.sim_dt
+N_SUBSTEPS = ROBOT.n_substeps
 INIT_SECONDS = 1.0
 PUSH_ONSET_S = 2.0
 PUSH_DURATION_S = 0.2
@@ -143,10 +152,9 @@ PER_DIRECTION = 25
 FORCE_RANGE = (525.0, 575.0)
 MAX_START_FRAME = 5000  # 100 s: every LAFAN1 dance clip (>= 131 s) fits start + 22 s
 
-ROOT = g1.KEY_BODIES.index(g1.ROOT_BODY)
-ANCHOR = g1.KEY_BODIES.index(g1.ANCHOR_BODY)
-LIMBS = tuple(g1.KEY_BODIES.index(n) for n in
-              ("left_wrist_yaw_link", "right_wrist_yaw_link", "left_ankle_roll_link", "right_ankle_roll_link"))
+ROOT = ROBOT.root_key
+ANCHOR = ROBOT.anchor_key
+LIMBS = ROBOT.limb_keys  # hands (wrist_yaw links), then feet (ankle_roll links)
 
 # ---------------------------------------------------------------------- the paper's numbers
 # What the StableMimic paper reports, as far as this repository knows it: only values quoted
@@ -169,30 +177,43 @@ def paper_label(method: str) -> str:
 # ====================================================================== references
 @dataclasses.dataclass
 class Reference:
-    """One command clip reduced to what the evaluation needs (key bodies only, float32)."""
+    """One command clip reduced to what the evaluation needs (key bodies only, float32, numpy);
+    ``frame(k)`` is its frame ``k`` as a `motion.ReferenceFrame`, the env's form."""
 
     name: str
-    joint_pos: np.ndarray     # (T, 29)
-    joint_vel: np.ndarray     # (T, 29)
-    key_pos: np.ndarray       # (T, 14, 3) world
-    key_quat: np.ndarray      # (T, 14, 4) world, w x y z
-    root_lin_vel: np.ndarray  # (T, 3) world
-    root_ang_vel: np.ndarray  # (T, 3) world
+    joint_pos: np.ndarray     # (T, J)
+    joint_vel: np.ndarray     # (T, J)
+    key_pos: np.ndarray       # (T, K, 3) world
+    key_quat: np.ndarray      # (T, K, 4) world, w x y z
+    key_lin_vel: np.ndarray   # (T, K, 3) world
+    key_ang_vel: np.ndarray   # (T, K, 3) world
 
     @property
     def length(self) -> int:
         return len(self.joint_pos)
 
+    @property
+    def root_lin_vel(self) -> np.ndarray:  # (T, 3) world
+        return self.key_lin_vel[:, ROOT]
+
+    @property
+    def root_ang_vel(self) -> np.ndarray:  # (T, 3) world
+        return self.key_ang_vel[:, ROOT]
+
+    def frame(self, k) -> ReferenceFrame:
+        """Frame(s) ``k`` (an int or an index array) of the clip."""
+        return ReferenceFrame(joint_pos=self.joint_pos[k], joint_vel=self.joint_vel[k], pos=self.key_pos[k],
+                              quat=self.key_quat[k], lin_vel=self.key_lin_vel[k], ang_vel=self.key_ang_vel[k])
+
     @classmethod
-    def from_motion(cls, m: Mapping[str, Any]) -> Reference:
-        if abs(float(np.asarray(m["fps"]).reshape(-1)[0]) - 1.0 / DT) > 1e-6:
-            raise ValueError(f"motion {m.get('clip_name')}: evaluation needs 50 fps motions")
+    def from_motion(cls, m: Mapping[str, Any], robot: RobotSpec = ROBOT) -> Reference:
+        if abs(float(np.asarray(m["fps"]).reshape(-1)[0]) - robot.control_hz) > 1e-6:
+            raise ValueError(f"motion {m.get('clip_name')}: evaluation needs {robot.control_hz:g} fps motions")
         names = [str(b) for b in m["body_names"]]
-        kb = [names.index(b) for b in g1.KEY_BODIES]
-        root = names.index(g1.ROOT_BODY)
+        kb = [names.index(b) for b in robot.key_bodies]
         f = lambda a: np.ascontiguousarray(a, np.float32)
         return cls(str(m["clip_name"]), f(m["joint_pos"]), f(m["joint_vel"]), f(m["body_pos_w"][:, kb]),
-                   f(m["body_quat_w"][:, kb]), f(m["body_lin_vel_w"][:, root]), f(m["body_ang_vel_w"][:, root]))
+                   f(m["body_quat_w"][:, kb]), f(m["body_lin_vel_w"][:, kb]), f(m["body_ang_vel_w"][:, kb]))
 
 
 def resolve_motion_paths(motions: Sequence[str] | str | None) -> list[str]:
@@ -208,7 +229,7 @@ def resolve_motion_paths(motions: Sequence[str] | str | None) -> list[str]:
     out: list[str] = []
     for item in motions:
         if item in motion.SUBSETS:
-            d = Path(os.environ.get("STABLEMIMIC_LAFAN_DIR", REPO.parent / "shared" / "data" / "lafan1_g1"))
+            d = paths.lafan_dir()
             out += [str(d / f"{n}.csv") for n in motion.SUBSETS[item]]
         else:
             out.append(str(item))
@@ -313,7 +334,7 @@ class ZeroPolicy:
     name = "zero"
 
     def __call__(self, obs: np.ndarray):
-        return np.zeros((len(obs), N.ACTION), np.float32), None
+        return np.zeros((len(obs), ROBOT.num_joints), np.float32), None
 
 
 def _is_checkpoint_dir(p: Path) -> bool:
@@ -551,7 +572,7 @@ def make_disturbances(seed: int = DISTURBANCE_SEED, clips: Sequence[str] | None 
         "version": 1,
         "seed": seed,
         "generator": "stablemimic_jax.evaluation.make_disturbances(seed)",
-        "body": g1.ANCHOR_BODY,
+        "body": ROBOT.anchor_body,
         "duration_s": PUSH_DURATION_S,
         "onset_s_after_start": PUSH_ONSET_S,
         "horizon_s_after_onset": HORIZON_S,
@@ -585,29 +606,41 @@ class Push:
     direction: tuple[float, float]  # in the torso heading frame at the onset
     magnitude: float      # N
 
+    def world_force(self, torso_quat: np.ndarray) -> np.ndarray:
+        """(3,) world force: ``direction`` in the heading (yaw) frame of ``torso_quat`` (w x y z),
+        horizontal, of ``magnitude`` N (fixed at the onset for the whole push)."""
+        yaw = _yaw(np.asarray(torso_quat))
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = self.direction
+        return self.magnitude * np.array([c * dx - s * dy, s * dx + c * dy, 0.0])
+
 
 class Runner:
     """Plain-MuJoCo closed loop for one policy (see the module docstring)."""
 
-    def __init__(self, policy, references: Sequence[Reference] = (), model: mujoco.MjModel | None = None):
+    def __init__(self, policy, references: Sequence[Reference] = (), model: mujoco.MjModel | None = None,
+                 robot: RobotSpec = ROBOT, layout: ObsLayout | None = None):
         self.policy = policy
         self.refs = list(references)
-        self.model = model or mujoco.MjModel.from_xml_path(str(g1.scene_xml()))
+        self.robot = robot
+        self.layout = layout or make_layout(robot)
+        self.model = model or robot.mj_model()
         m = self.model
-        if abs(m.opt.timestep - g1.SIM_DT) > 1e-12:
-            raise ValueError(f"model timestep {m.opt.timestep}, expected {g1.SIM_DT}")
+        if abs(m.opt.timestep - robot.sim_dt) > 1e-12:
+            raise ValueError(f"model timestep {m.opt.timestep}, expected {robot.sim_dt}")
         self.data = mujoco.MjData(m)
-        self.n_substeps = int(round(DT / m.opt.timestep))
-        self.key_body_ids = np.array([m.body(n).id for n in g1.KEY_BODIES])
-        self.root_body = m.body(g1.ROOT_BODY).id
-        self.torso_body = m.body(g1.ANCHOR_BODY).id
-        self.robot_geoms, self.geom_r, self.geom_half = E.robot_geom_extent(m)
+        self.dt = robot.control_dt
+        self.n_substeps = int(round(self.dt / m.opt.timestep))
+        self.key_body_ids = np.array([m.body(n).id for n in robot.key_bodies])
+        self.root_body = m.body(robot.root_body).id
+        self.torso_body = m.body(robot.anchor_body).id
+        self.robot_geoms, self.geom_r, self.geom_half = E.robot_geom_extent(m, robot.floor_geom)
         self.joint_lo, self.joint_hi = m.jnt_range[1:, 0], m.jnt_range[1:, 1]
         self.joint_limited = np.asarray(m.jnt_limited[1:], bool)
         self._bad_warnings = [(w, int(getattr(mujoco.mjtWarning, w))) for w in MUJOCO_BAD_WARNINGS]
-        self.default = g1.DEFAULT_JOINT_POS.astype(np.float64)
-        self.scale = g1.ACTION_SCALE.astype(np.float64)
-        self._frame_fn = make_frame_fn(self.key_body_ids, self.root_body)
+        self.default = robot.default_joint_pos.astype(np.float64)
+        self.scale = robot.action_scale.astype(np.float64)
+        self._frame_fn = make_frame_fn(self.key_body_ids, self.root_body, robot, self.layout)
 
     # ------------------------------------------------------------------ state
     def set_state(self, ref: Reference, frame: int) -> None:
@@ -624,7 +657,7 @@ class Runner:
         mujoco.mju_rotVecQuat(ang, ref.root_ang_vel[frame].astype(np.float64), _conj(q))
         d.qvel[3:6] = ang
         d.qvel[6:] = ref.joint_vel[frame]
-        mujoco.mj_kinematics(self.model, d)
+        P.mj_kinematics(self.model, d)
         low = np.min(E.lowest_geom_z(d.geom_xpos[self.robot_geoms, 2], d.geom_xmat[self.robot_geoms, 8],
                                      self.geom_r, self.geom_half))
         d.qpos[2] += max(0.0, FLOOR_MARGIN - low)
@@ -632,12 +665,10 @@ class Runner:
         d.ctrl[:] = d.qpos[7:]
 
     def update_kinematics(self) -> None:
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_comPos(self.model, self.data)
-        mujoco.mj_comVel(self.model, self.data)
+        P.mj_positions_and_velocities(self.model, self.data)
 
     def frame(self, ref: Reference, cmd_frame: int, last_action: np.ndarray, held: bool = False):
-        """(221 observation frame, key-body world linear velocities (14, 3)) of the current state.
+        """(observation frame (221), key-body world linear velocities (K, 3)) of the current state.
         ``held``: the command is a frozen pose, so its joint velocities are zero."""
         d = self.data
         f32 = lambda a: np.asarray(a, np.float32)
@@ -674,7 +705,7 @@ class Runner:
         excess = np.where(self.joint_limited, np.maximum(self.joint_lo - q, q - self.joint_hi), 0.0)
         if excess.max() > DIVERGE_JOINT_RAD:
             j = int(np.argmax(excess))
-            return f"joint {g1.JOINT_NAMES[j]} {excess[j]:.3g} rad outside its range (> {DIVERGE_JOINT_RAD:g} rad)"
+            return f"joint {self.robot.joint_names[j]} {excess[j]:.3g} rad outside its range (> {DIVERGE_JOINT_RAD:g} rad)"
         return None
 
     # ------------------------------------------------------------------ rollout
@@ -683,7 +714,7 @@ class Runner:
         """Closed loop from ``ref`` frame ``start`` for ``steps`` control steps.
 
         Returns per-frame arrays (``steps + 1`` frames, frame 0 the initial state): ``key_pos``
-        (14, 3), ``key_lin_vel`` (14, 3), ``root_pos``, ``root_quat``, ``joint_pos``,
+        (K, 3), ``key_lin_vel`` (K, 3), ``root_pos``, ``root_quat``, ``joint_pos``,
         ``joint_vel``, ``cmd_frame`` (``record_state``: also the full ``qpos``, ``qvel``); per
         step (``steps``, entry ``k`` produced frame ``k+1``): ``action``, ``target``, ``gate``;
         per physics substep: ``tau``, ``qdot`` (before the substep). ``hold_from``: from that
@@ -697,18 +728,19 @@ class Runner:
         T = ref.length
         self.set_state(ref, start)
         x0 = d.xpos.copy()
-        last = np.zeros(N.ACTION, np.float32)
+        nj, nk = self.robot.num_joints, self.robot.num_key_bodies
+        last = np.zeros(nj, np.float32)
         fr, lin = self.frame(ref, start, last)
-        hist = np.tile(fr, (N.HISTORY, 1))
+        hist = np.tile(fr, (self.layout.history, 1))
         nsub = self.n_substeps
         rec: dict[str, Any] = {
-            "key_pos": np.zeros((steps + 1, 14, 3), np.float32), "key_lin_vel": np.zeros((steps + 1, 14, 3), np.float32),
+            "key_pos": np.zeros((steps + 1, nk, 3), np.float32), "key_lin_vel": np.zeros((steps + 1, nk, 3), np.float32),
             "root_pos": np.zeros((steps + 1, 3)), "root_quat": np.zeros((steps + 1, 4)),
-            "joint_pos": np.zeros((steps + 1, 29), np.float32), "joint_vel": np.zeros((steps + 1, 29), np.float32),
+            "joint_pos": np.zeros((steps + 1, nj), np.float32), "joint_vel": np.zeros((steps + 1, nj), np.float32),
             "cmd_frame": np.zeros(steps + 1, np.int64),
-            "action": np.zeros((steps, 29), np.float32), "target": np.zeros((steps, 29), np.float32),
+            "action": np.zeros((steps, nj), np.float32), "target": np.zeros((steps, nj), np.float32),
             "gate": np.full((steps, 2), np.nan, np.float32),
-            "tau": np.zeros((steps * nsub, 29), np.float32), "qdot": np.zeros((steps * nsub, 29), np.float32),
+            "tau": np.zeros((steps * nsub, nj), np.float32), "qdot": np.zeros((steps * nsub, nj), np.float32),
         }
         if record_state:
             rec["qpos"] = np.zeros((steps + 1, m.nq))
@@ -733,22 +765,19 @@ class Runner:
         for k in range(steps):
             mean, gate = self.policy(hist.reshape(1, -1))
             a = np.asarray(mean, np.float32).reshape(-1)
-            if a.shape != (N.ACTION,) or not np.all(np.isfinite(a)):
+            if a.shape != (nj,) or not np.all(np.isfinite(a)):
                 why = (f"non-finite policy output ({int(np.sum(~np.isfinite(a)))} of {a.size} entries)"
-                       if a.shape == (N.ACTION,) else f"policy output of shape {a.shape}")
+                       if a.shape == (nj,) else f"policy output of shape {a.shape}")
                 break
             target = self.default + self.scale * a
             d.ctrl[:] = target
             if push is not None and k == push.step:
-                yaw = _yaw(d.xquat[self.torso_body])
-                c, s = np.cos(yaw), np.sin(yaw)
-                dx, dy = push.direction
-                force = push.magnitude * np.array([c * dx - s * dy, s * dx + c * dy, 0.0])
+                force = push.world_force(d.xquat[self.torso_body])
             on = push is not None and push.step <= k < push.step + push.steps
             d.xfrc_applied[self.torso_body, :3] = force if on else 0.0
             for s_ in range(nsub):
                 rec["qdot"][k * nsub + s_] = d.qvel[6:]
-                mujoco.mj_step(m, d)
+                P.mj_step(m, d, 1)
                 rec["tau"][k * nsub + s_] = d.actuator_force
                 why = self._substep_divergence()
                 if why is not None:
@@ -779,7 +808,7 @@ class Runner:
                     cut = per["substep"] if key in ("tau", "qdot") else per["step"] if key in (
                         "action", "target", "gate") else per["frame"]
                     rec[key] = v[:cut]
-            rec["divergence"] = {"frame": n, "time_s": n * DT, "reason": why}
+            rec["divergence"] = {"frame": n, "time_s": n * self.dt, "reason": why}
         return rec
 
     # ------------------------------------------------------------------ protocols
@@ -859,18 +888,24 @@ def _conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
-def make_frame_fn(key_body_ids: np.ndarray, root_body: int) -> Callable:
-    """Jitted observation frame from MuJoCo state arrays, built with the env's functions."""
+def make_frame_fn(key_body_ids: np.ndarray, root_body: int, robot: RobotSpec = ROBOT,
+                  layout: ObsLayout | None = None) -> Callable:
+    """Jitted actor observation frame from MuJoCo state arrays, built with the env's functions
+    and assembled by the layout (the hidden get-up blocks zero, as the actor sees them)."""
+    layout = layout or make_layout(robot)
     kb = np.asarray(key_body_ids)
-    default = jnp.asarray(g1.DEFAULT_JOINT_POS)
+    default = jnp.asarray(robot.default_joint_pos)
+    anchor = robot.anchor_key
+    hidden = {g: jnp.zeros(layout.group_size(g)) for g in layout.groups
+              if not any(b.actor for b in layout.frame_blocks if b.group == g)}
 
     @jax.jit
     def frame_fn(qpos, qvel, xpos, xquat, cvel, subtree_com, ref_jp, ref_jv, ref_quat, last_action):
         view = E.robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, kb, root_body)
         ref = {"joint_pos": ref_jp, "joint_vel": ref_jv, "quat": ref_quat}
-        cmd = E.command_features(ref, view, ANCHOR)
-        prop = E.proprio_features(view, last_action, default)
-        return jnp.concatenate([cmd, jnp.zeros(E.GETUP_DIM), prop]), view["lin_vel"]
+        groups = {"command": E.command_features(ref, view, anchor),
+                  "proprio": E.proprio_features(view, last_action, default), **hidden}
+        return layout.frame(groups), view["lin_vel"]
 
     return frame_fn
 
@@ -916,7 +951,7 @@ def recovery_window(rec: Mapping[str, np.ndarray], fall_frame: int) -> dict[str,
         "joint_speed": np.abs(rec["joint_vel"][f0 + 1:f1 + 1]).astype(np.float32),
         "pd_target_rate": (np.abs(tgt - prev)[f0:f1] / DT).astype(np.float32),
         "torque": np.abs(tau).astype(np.float32),
-        "positive_energy": np.array([np.sum(np.maximum(tau * qd, 0.0)) * g1.SIM_DT]),
+        "positive_energy": np.array([np.sum(np.maximum(tau * qd, 0.0)) * SIM_DT]),
         "pelvis_displacement": np.array([np.linalg.norm(rec["root_pos"][f1, :2] - rec["root_pos"][f0, :2])]),
         "gate_recovery": np.asarray(rec["gate"][f0:f1, 1], np.float32),
     }

@@ -42,6 +42,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 from stablemimic_jax import g1
 from stablemimic_jax import networks as N
+from stablemimic_jax.obs import LAYOUT, ObsLayout
+from stablemimic_jax.robot import RobotSpec
 
 OPSET = 17
 IR_VERSION = 8
@@ -90,12 +92,13 @@ def check_finite(params: Mapping[str, Any], normalizer: Any = None) -> None:
         raise ValueError(f"observation normalizer std has {int(np.sum(std <= 0.0))} entries <= 0: refusing to export")
 
 
-def normalizer_mean_std(normalizer: Any) -> tuple[np.ndarray, np.ndarray]:
+def normalizer_mean_std(normalizer: Any, layout: ObsLayout = LAYOUT) -> tuple[np.ndarray, np.ndarray]:
     """(mean, std) of the actor normalizer: a ``{"actor": state, ...}`` dict, a brax
     ``RunningStatisticsState`` / ``NestedMeanStd``, a ``{"mean", "std"}`` dict or ``None``
     (identity)."""
+    n = layout.actor_size
     if normalizer is None:
-        return np.zeros(N.ACTOR_OBS, np.float32), np.ones(N.ACTOR_OBS, np.float32)
+        return np.zeros(n, np.float32), np.ones(n, np.float32)
     if isinstance(normalizer, Mapping) and "actor" in normalizer:
         normalizer = normalizer["actor"]
     if isinstance(normalizer, Mapping):
@@ -104,8 +107,8 @@ def normalizer_mean_std(normalizer: Any) -> tuple[np.ndarray, np.ndarray]:
         mean, std = normalizer.mean, normalizer.std
     mean = np.asarray(mean, np.float32).reshape(-1)
     std = np.asarray(std, np.float32).reshape(-1)
-    if mean.shape != (N.ACTOR_OBS,) or std.shape != (N.ACTOR_OBS,):
-        raise ValueError(f"actor normalizer must have {N.ACTOR_OBS} entries, got {mean.shape}, {std.shape}")
+    if mean.shape != (n,) or std.shape != (n,):
+        raise ValueError(f"actor normalizer must have {n} entries, got {mean.shape}, {std.shape}")
     return mean, std
 
 
@@ -156,36 +159,34 @@ class _Builder:
         return self.op("Gemm", [x, w, b], f"{prefix}/output", out=out)
 
 
-def gate_indices() -> np.ndarray:
-    """Indices of the 372 gate inputs (proprio of the 4 frames, oldest first) in the 884 obs."""
-    start = N.COMMAND_DIM + N.GETUP_DIM
-    return np.concatenate([f * N.FRAME + start + np.arange(N.PROPRIO_DIM) for f in range(N.HISTORY)]
-                          ).astype(np.int64)
+def gate_indices(layout: ObsLayout = LAYOUT) -> np.ndarray:
+    """Indices of the gate inputs (372: the proprio of the 4 frames, oldest first) in the actor obs."""
+    return layout.gate_indices
 
 
 def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: float = 1.0,
-               kind: str | None = None, obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP
-               ) -> onnx.ModelProto:
-    """ONNX model of the deployable actor (see the module docstring)."""
+               kind: str | None = None, obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP,
+               layout: ObsLayout = LAYOUT) -> onnx.ModelProto:
+    """ONNX model of the deployable actor (see the module docstring) for an observation ``layout``."""
     ap = actor_params_of(params)
     kind = kind or kind_of(ap)
     if kind != kind_of(ap):
         raise ValueError(f"params are a {kind_of(ap)!r} actor, not {kind!r}")
     obs_clip, action_clip = check_clip("obs_clip", obs_clip), check_clip("action_clip", action_clip)
     check_finite(params, normalizer)
-    mean, std = normalizer_mean_std(normalizer)
+    mean, std = normalizer_mean_std(normalizer, layout)
     b = _Builder()
     x = b.op("Sub", ["obs", b.const("obs_mean", mean[None])], "obs_centered")
     x = b.op("Div", [x, b.const("obs_std", std[None])], "obs_normalized")
     x = b.op("Clip", [x, b.const("obs_clip_lo", np.array(-obs_clip, np.float32)),
                       b.const("obs_clip_hi", np.array(obs_clip, np.float32))], "obs_clip", out=OBS_CLIPPED)
-    outputs = [helper.make_tensor_value_info("action_mean", TensorProto.FLOAT, ["batch", N.ACTION])]
+    outputs = [helper.make_tensor_value_info("action_mean", TensorProto.FLOAT, ["batch", layout.num_actions])]
     if kind == "mlp":
         mu = b.mlp(x, ap["policy"], "policy")
     else:
         mu_m = b.mlp(x, ap["motion_expert"], "motion_expert")
         mu_r = b.mlp(x, ap["recovery_expert"], "recovery_expert")
-        g = b.op("Gather", [x, b.const("gate_idx", gate_indices())], "gate_obs", axis=1)
+        g = b.op("Gather", [x, b.const("gate_idx", gate_indices(layout))], "gate_obs", axis=1)
         z = b.mlp(g, ap["gate"], "gate")
         z = b.op("Div", [z, b.const("gate_tau", np.array(gate_tau, np.float32))], "gate_logits")
         w = b.op("Softmax", [z], "gate", out="gate_weights", axis=-1)
@@ -200,36 +201,27 @@ def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: floa
                   b.const("action_clip_hi", np.array(action_clip, np.float32))], "action_clip", out="action_mean")
     graph = helper.make_graph(
         b.nodes, f"stablemimic_{kind}_actor",
-        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", N.ACTOR_OBS])],
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", layout.actor_size])],
         outputs, initializer=b.inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
                               producer_name="stablemimic_jax")
     model.ir_version = IR_VERSION
     helper.set_model_props(model, {"actor_kind": kind, "gate_tau": str(gate_tau), "obs_clip": str(obs_clip),
                                    "action_clip": str(action_clip),
-                                   "obs_layout": "4 x [command 64 | getup 64 zeros | proprio 93], oldest first"})
+                                   "obs_layout": f"{layout.history} x [" + " | ".join(
+                                       f"{g} {layout.group_size(g)}" + ("" if any(
+                                           b.actor for b in layout.frame_blocks if b.group == g) else " zeros")
+                                       for g in layout.groups) + "], oldest first"})
     onnx.checker.check_model(model)
     return model
 
 
 def policy_metadata(kind: str, gate_tau: float = 1.0, onnx_file: str | None = None,
-                    obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP) -> dict:
-    """Everything a deployment needs besides the network: joints, PD, rates, observation layout."""
-    frame_blocks = [
-        {"name": "command", "size": N.COMMAND_DIM, "parts": [
-            {"name": "ref_joint_pos", "size": 29, "unit": "rad"},
-            {"name": "ref_joint_vel", "size": 29, "unit": "rad/s"},
-            {"name": "ref_anchor_ori_6d_in_robot_anchor_frame", "size": 6,
-             "note": "first two columns of R(q_robot_torso^-1 q_ref_torso), row-major"}]},
-        {"name": "getup", "size": N.GETUP_DIM, "parts": [{"name": "zeros", "size": 64,
-                                                          "note": "always zero at deployment"}]},
-        {"name": "proprio", "size": N.PROPRIO_DIM, "parts": [
-            {"name": "base_ang_vel_body", "size": 3, "unit": "rad/s", "note": "pelvis frame (qvel[3:6])"},
-            {"name": "projected_gravity", "size": 3, "note": "world (0,0,-1) in the pelvis frame"},
-            {"name": "joint_pos_minus_default", "size": 29, "unit": "rad"},
-            {"name": "joint_vel", "size": 29, "unit": "rad/s"},
-            {"name": "last_action", "size": 29, "note": "previous raw action (policy output)"}]},
-    ]
+                    obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP,
+                    robot: RobotSpec = g1.SPEC, layout: ObsLayout = LAYOUT) -> dict:
+    """Everything a deployment needs besides the network: joints, PD, rates, observation layout
+    (all from ``robot`` and ``layout``)."""
+    L, r = layout, robot
     return {
         "format": "stablemimic_policy/1",
         "onnx": onnx_file,
@@ -237,14 +229,14 @@ def policy_metadata(kind: str, gate_tau: float = 1.0, onnx_file: str | None = No
         "gate_tau": gate_tau if kind == "moe" else None,
         "obs_clip": float(obs_clip),
         "action_clip": float(action_clip),
-        "inputs": {"obs": ["batch", N.ACTOR_OBS]},
-        "outputs": ({"action_mean": ["batch", N.ACTION], "gate_weights": ["batch", 2]} if kind == "moe"
-                    else {"action_mean": ["batch", N.ACTION]}),
+        "inputs": {"obs": ["batch", L.actor_size]},
+        "outputs": ({"action_mean": ["batch", L.num_actions], "gate_weights": ["batch", 2]} if kind == "moe"
+                    else {"action_mean": ["batch", L.num_actions]}),
         "gate_weights_order": ["motion_expert", "recovery_expert"] if kind == "moe" else None,
         "observation": {
-            "size": N.ACTOR_OBS, "history": N.HISTORY, "history_order": "oldest_first",
-            "frame_size": N.FRAME, "frame_blocks": frame_blocks,
-            "history_init": "at start the history holds the first frame repeated 4 times",
+            "size": L.actor_size, "history": L.history, "history_order": "oldest_first",
+            "frame_size": L.frame_size, "frame_blocks": L.frame_metadata(),
+            "history_init": f"at start the history holds the first frame repeated {L.history} times",
             "normalization": "folded into the ONNX graph: clip((obs - mean) / std, -obs_clip, obs_clip)",
             "command_advances": "one reference frame per control step (50 fps motions)",
         },
@@ -253,20 +245,20 @@ def policy_metadata(kind: str, gate_tau: float = 1.0, onnx_file: str | None = No
             "clip": "action_mean is already clipped to [-action_clip, action_clip] in the ONNX graph",
             "deterministic": "use action_mean (no sampling)",
         },
-        "joint_names": list(g1.JOINT_NAMES),
-        "default_joint_pos": [float(v) for v in g1.DEFAULT_JOINT_POS],
-        "action_scale": [float(v) for v in g1.ACTION_SCALE],
-        "kp": [float(v) for v in g1.KP],
-        "kd": [float(v) for v in g1.KD],
-        "effort_limit": [float(v) for v in g1.EFFORT_LIMIT],
-        "armature": [float(v) for v in g1.JOINT_ARMATURE],
-        "control_rate_hz": 1.0 / g1.CONTROL_DT,
-        "control_dt": g1.CONTROL_DT,
-        "physics_dt": g1.SIM_DT,
-        "substeps": g1.N_SUBSTEPS,
-        "key_bodies": list(g1.KEY_BODIES),
-        "anchor_body": g1.ANCHOR_BODY,
-        "root_body": g1.ROOT_BODY,
+        "joint_names": list(r.joint_names),
+        "default_joint_pos": [float(v) for v in r.default_joint_pos],
+        "action_scale": [float(v) for v in r.action_scale],
+        "kp": [float(v) for v in r.kp],
+        "kd": [float(v) for v in r.kd],
+        "effort_limit": [float(v) for v in r.effort_limit],
+        "armature": [float(v) for v in r.armature],
+        "control_rate_hz": 1.0 / r.control_dt,
+        "control_dt": r.control_dt,
+        "physics_dt": r.sim_dt,
+        "substeps": r.n_substeps,
+        "key_bodies": list(r.key_bodies),
+        "anchor_body": r.anchor_body,
+        "root_body": r.root_body,
     }
 
 

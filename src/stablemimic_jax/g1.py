@@ -1,4 +1,5 @@
-"""Unitree G1 29-DoF constants: the one place for joint order, key bodies and actuation.
+"""Unitree G1 29-DoF: the robot's `RobotSpec` (`SPEC`), the one place for joint order, key bodies
+and actuation. The module-level names (JOINT_NAMES, KP, ...) are the spec's fields.
 
 Joint order is the LAFAN1->G1 CSV order (= the MJCF order of robots/g1/g1.xml, asserted in
 tests). kp/kd/action scale follow BeyondMimic: kp = armature w^2, kd = 2 zeta armature w with
@@ -12,13 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-_PKG_ROOT = Path(__file__).resolve().parents[2]
+from stablemimic_jax.paths import default_robot_dir
+from stablemimic_jax.robot import RobotSpec
 
 
 def robot_dir() -> Path:
     """Folder holding g1.xml/scene.xml (override with STABLEMIMIC_ROBOT_DIR)."""
     env = os.environ.get("STABLEMIMIC_ROBOT_DIR")
-    d = Path(env) if env else _PKG_ROOT / "robots" / "g1"
+    d = Path(env) if env else default_robot_dir("g1")
     if not (d / "scene.xml").exists():
         raise FileNotFoundError(f"G1 scene not found: {d / 'scene.xml'} (set STABLEMIMIC_ROBOT_DIR)")
     return d
@@ -39,7 +41,6 @@ JOINT_NAMES: tuple[str, ...] = (
     "right_shoulder_pitch_joint", "right_shoulder_roll_joint", "right_shoulder_yaw_joint",
     "right_elbow_joint", "right_wrist_roll_joint", "right_wrist_pitch_joint", "right_wrist_yaw_joint",
 )
-NUM_JOINTS = len(JOINT_NAMES)  # 29
 
 # The 14 key bodies used by rewards, critic features and evaluation metrics (BeyondMimic order).
 KEY_BODIES: tuple[str, ...] = (
@@ -116,3 +117,12 @@ ACTION_SCALE = (0.25 * EFFORT_LIMIT / KP).astype(np.float32)
 CONTROL_DT = 0.02  # 50 Hz policy
 SIM_DT = 0.005
 N_SUBSTEPS = 4
+NUM_COLLISION_GEOMS = 17  # capsules and spheres of robots/g1/g1.xml (checked against the MJCF by the env)
+
+SPEC = RobotSpec(
+    name="g1_29dof", joint_names=JOINT_NAMES, key_bodies=KEY_BODIES, anchor_body=ANCHOR_BODY,
+    root_body=ROOT_BODY, end_effectors=END_EFFECTORS, feet=FEET, default_joint_pos=DEFAULT_JOINT_POS,
+    kp=KP, kd=KD, action_scale=ACTION_SCALE, effort_limit=EFFORT_LIMIT, armature=JOINT_ARMATURE,
+    stand_height=STAND_HEIGHT, control_dt=CONTROL_DT, sim_dt=SIM_DT, n_substeps=N_SUBSTEPS,
+    num_collision_geoms=NUM_COLLISION_GEOMS, scene_xml=scene_xml)
+NUM_JOINTS = SPEC.num_joints  # 29

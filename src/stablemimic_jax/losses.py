@@ -9,7 +9,7 @@ Gate losses (the paper's terms as we read them; gate index 0 = motion expert, 1 
 * gate cross-entropy ``L_gate = -mean_samples c_i sum_k y_k log w_k`` with the soft regime target
   ``y`` (tracking ``(1, 0)``, recovery ``(0, 1)``, blended during a hand-over), computed from the
   (temperature-scaled) gate logits with ``log_softmax``; ``c_i`` is the paper's "transition 4.0"
-  on transition samples and 1 elsewhere (our reading, see ``PPOConfig``);
+  on transition samples and 1 elsewhere (our reading, see ``config.PPOConfig``);
 * gate temporal consistency ``L_cons = mean over valid pairs of ||w_{t+1} - w_t||^2``, a pair
   ``(t, t+1)`` being valid when both steps have the same regime and no episode ended at ``t``;
 * transition expert alignment ``L_align = mean over transition samples of
@@ -19,21 +19,22 @@ Gate losses (the paper's terms as we read them; gate index 0 = motion expert, 1 
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from stablemimic_jax.config import PPOLossConfig
 from stablemimic_jax.networks import (GATE_MOTION, GATE_RECOVERY, Networks, NormalizerParams, entropy,
                                       kl_diag_gaussian, log_prob, normalize)
 
 
-def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
-    """Mean of ``x`` over entries where ``mask`` is nonzero; 0 when the mask is empty."""
+def masked_mean(x: jax.Array, mask: jax.Array, empty: float = 0.0) -> jax.Array:
+    """Mean of ``x`` over the entries where ``mask`` is nonzero; ``empty`` when there are none
+    (the gate losses take 0, so an empty mask adds nothing; the trainer's metrics take NaN)."""
     mask = mask.astype(x.dtype)
     n = jnp.sum(mask)
-    return jnp.where(n > 0, jnp.sum(x * mask) / jnp.maximum(n, 1.0), 0.0)
+    return jnp.where(n > 0, jnp.sum(x * mask) / jnp.maximum(n, 1.0), empty)
 
 
 def gae(rewards: jax.Array, values: jax.Array, bootstrap_value: jax.Array,
@@ -123,7 +124,7 @@ def gate_temporal_consistency(gate_weights: jax.Array, regime: jax.Array, dones:
     """
     squared_diff = jnp.sum((gate_weights[1:] - gate_weights[:-1]) ** 2, axis=-1)
     valid = (regime[1:] == regime[:-1]) & (dones[:-1] == 0)
-    return _masked_mean(squared_diff, valid)
+    return masked_mean(squared_diff, valid, empty=0.0)
 
 
 def transition_expert_alignment(expert_means: jax.Array, is_transition: jax.Array) -> jax.Array:
@@ -137,7 +138,7 @@ def transition_expert_alignment(expert_means: jax.Array, is_transition: jax.Arra
     """
     mu_motion, mu_recovery = expert_means[..., GATE_MOTION, :], expert_means[..., GATE_RECOVERY, :]
     squared_dist = jnp.sum((mu_motion - mu_recovery) ** 2, axis=-1)
-    return _masked_mean(squared_dist, is_transition)
+    return masked_mean(squared_dist, is_transition, empty=0.0)
 
 
 def adaptive_lr(lr: jax.Array | float, kl: jax.Array | float, desired_kl: float = 0.01,
@@ -170,25 +171,9 @@ class PPOBatch(NamedTuple):
     is_transition: jax.Array  # (T, B) hand-over mask
 
 
-@dataclasses.dataclass(frozen=True)
-class PPOLossConfig:
-    """Loss coefficients; ``entropy_coef`` and ``alignment_coef`` have no default on purpose."""
-
-    entropy_coef: float
-    alignment_coef: float
-    clip: float = 0.2
-    value_coef: float = 1.0
-    value_clipped: bool = True
-    gate_ce_coef: float = 0.1
-    consistency_coef: float = 0.01
-    transition_ce_weight: float = 1.0   # c_i of transition samples in the gate cross-entropy
-    entropy_reduction: str = "sum"      # entropy over the action dims: "sum" (rsl_rl) or "mean"
-    obs_clip: float | None = None       # normalized observations clipped to +-obs_clip
-
-
 def ppo_loss(params: Any, networks: Networks, normalizer_params: NormalizerParams, batch: PPOBatch,
              config: PPOLossConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """StableMimic PPO objective on one time-major minibatch.
+    """StableMimic PPO objective on one time-major minibatch (``config``: ``PPOConfig.loss_config()``).
 
     ``loss = surrogate + value_coef * value - entropy_coef * entropy + gate_ce_coef * L_gate
     + consistency_coef * L_cons + alignment_coef * L_align``. Observations are normalized with

@@ -75,11 +75,12 @@ import numpy as np
 from flax import struct
 
 from stablemimic_jax import g1
+from stablemimic_jax.robot import RobotSpec
 
 PathLike = str | os.PathLike[str]
 Motion = dict[str, Any]
 
-CSV_COLUMNS = 36  # root pos (3) + root quat xyzw (4) + 29 joints
+CSV_COLUMNS = 7 + g1.NUM_JOINTS  # 36: root pos (3) + root quat xyzw (4) + the G1's 29 joints
 CSV_FPS = 30.0
 MOTION_FPS = 50.0
 QUAT_NORM_TOL = 0.05
@@ -138,9 +139,18 @@ def _model_info() -> _ModelInfo:
     )
 
 
-def model_body_names() -> tuple[str, ...]:
-    """All bodies of the G1 scene except the world, in model order (the motion body axis)."""
-    return _model_info().body_names
+def model_body_names(robot: RobotSpec | None = None) -> tuple[str, ...]:
+    """All bodies of the robot's scene (default the G1) except the world, in model order (the
+    motion body axis)."""
+    if robot is None or robot is g1.SPEC:
+        return _model_info().body_names
+    return _robot_body_names(robot)
+
+
+@functools.lru_cache(maxsize=8)
+def _robot_body_names(robot: RobotSpec) -> tuple[str, ...]:
+    m = robot.mj_model()
+    return tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, m.nbody))
 
 
 # ----------------------------------------------------------------------------- CSV
@@ -375,8 +385,11 @@ def _reorder(arr: np.ndarray, names: list[str], wanted: Sequence[str], source: s
     return np.take(arr, [names.index(w) for w in wanted], axis=axis)
 
 
-def _validate_motion(data: Mapping[str, Any], source: str, default_name: str) -> Motion:
-    """Check fields and shapes, reorder joints/bodies to the model by name, return a motion dict."""
+def _validate_motion(data: Mapping[str, Any], source: str, default_name: str,
+                     robot: RobotSpec | None = None) -> Motion:
+    """Check fields and shapes, reorder joints/bodies to the model by name, return a motion dict
+    (``robot``: whose joints and bodies, default the G1)."""
+    joint_names = (robot or g1.SPEC).joint_names
     missing = [k for k in ("fps", *MOTION_ARRAYS) if k not in data]
     if missing:
         raise MotionFormatError(
@@ -394,7 +407,7 @@ def _validate_motion(data: Mapping[str, Any], source: str, default_name: str) ->
     if jp.ndim != 2 or jp.shape[0] < 1:
         raise MotionFormatError(f"{source}: field 'joint_pos' must have shape (T, J), got {jp.shape}")
     num_frames, num_joints = jp.shape
-    # The joint count comes from joint_names when given, else the G1's 29: a joint_pos of another
+    # The joint count comes from joint_names when given, else the robot's: a joint_pos of another
     # width is reported as joint_pos (not as a joint_vel "mismatch" against joint_pos's width).
     jv = arrays["joint_vel"]
     if "joint_names" in data:
@@ -406,10 +419,10 @@ def _validate_motion(data: Mapping[str, Any], source: str, default_name: str) ->
             raise MotionFormatError(
                 f"{source}: field 'joint_pos' has {num_joints} joint columns, expected {len(names)} "
                 f"(one per joint_names entry), shape {jp.shape}")
-    elif num_joints != g1.NUM_JOINTS:
+    elif num_joints != len(joint_names):
         raise MotionFormatError(
             f"{source}: field 'joint_pos' has {num_joints} joints and no joint_names; "
-            f"expected {g1.NUM_JOINTS} in g1.JOINT_NAMES order")
+            f"expected {len(joint_names)} in g1.JOINT_NAMES order")
     bp = arrays["body_pos_w"]
     if bp.ndim != 3 or bp.shape[0] != num_frames or bp.shape[2] != 3:
         raise MotionFormatError(
@@ -429,9 +442,9 @@ def _validate_motion(data: Mapping[str, Any], source: str, default_name: str) ->
 
     if "joint_names" in data:
         for key in ("joint_pos", "joint_vel"):
-            arrays[key] = _reorder(arrays[key], names, g1.JOINT_NAMES, source, "joint_names", axis=1)
+            arrays[key] = _reorder(arrays[key], names, joint_names, source, "joint_names", axis=1)
 
-    model_bodies = model_body_names()
+    model_bodies = model_body_names(robot)
     if "body_names" in data:
         names = _names(data["body_names"], source, "body_names")
         if len(names) != num_bodies:
@@ -454,7 +467,7 @@ def _validate_motion(data: Mapping[str, Any], source: str, default_name: str) ->
     return {
         "fps": np.array([float(fps.reshape(-1)[0])], dtype=np.float64),
         **arrays,
-        "joint_names": np.array(g1.JOINT_NAMES),
+        "joint_names": np.array(joint_names),
         "body_names": np.array(model_bodies),
         "clip_name": clip_name,
     }
@@ -569,15 +582,27 @@ def load_motions(paths: PathLike | Sequence[PathLike]) -> list[Motion]:
 # ----------------------------------------------------------------------------- library (jnp)
 
 @struct.dataclass
-class MotionFrame:
-    """Reference state of one frame (or a batch of frames: leading axes of the lookup)."""
+class ReferenceFrame:
+    """A reference frame (or a batch of frames: leading axes of the lookup): the one form used by
+    the env, the evaluator and render. ``pos`` .. ``ang_vel`` are over a body axis: the key bodies
+    (`MotionLibrary.reference`, `evaluation.Reference.frame`) or all stored bodies
+    (`MotionLibrary.frame`). Items read like a dict (``ref["pos"]``), as the kernel functions do."""
 
-    joint_pos: jax.Array       # (..., 29)
-    joint_vel: jax.Array       # (..., 29)
-    body_pos_w: jax.Array      # (..., B, 3)
-    body_quat_w: jax.Array     # (..., B, 4) w x y z
-    body_lin_vel_w: jax.Array  # (..., B, 3)
-    body_ang_vel_w: jax.Array  # (..., B, 3)
+    joint_pos: jax.Array  # (..., J)
+    joint_vel: jax.Array  # (..., J)
+    pos: jax.Array        # (..., B, 3) world
+    quat: jax.Array       # (..., B, 4) world, w x y z
+    lin_vel: jax.Array    # (..., B, 3) world
+    ang_vel: jax.Array    # (..., B, 3) world
+
+    def __getitem__(self, key: str):
+        return getattr(self, key)
+
+    # the motion-file names of the body arrays
+    body_pos_w = property(lambda self: self.pos)
+    body_quat_w = property(lambda self: self.quat)
+    body_lin_vel_w = property(lambda self: self.lin_vel)
+    body_ang_vel_w = property(lambda self: self.ang_vel)
 
 
 @struct.dataclass
@@ -589,8 +614,8 @@ class MotionLibrary:
     ``body_names`` and are static python ints.
     """
 
-    joint_pos: jax.Array       # (N, 29)
-    joint_vel: jax.Array       # (N, 29)
+    joint_pos: jax.Array       # (N, J)
+    joint_vel: jax.Array       # (N, J)
     body_pos_w: jax.Array      # (N, B, 3)
     body_quat_w: jax.Array     # (N, B, 4)
     body_lin_vel_w: jax.Array  # (N, B, 3)
@@ -600,28 +625,30 @@ class MotionLibrary:
     fps: float = struct.field(pytree_node=False)
     clip_names: tuple[str, ...] = struct.field(pytree_node=False)
     body_names: tuple[str, ...] = struct.field(pytree_node=False)
-    key_body_ids: tuple[int, ...] = struct.field(pytree_node=False)  # g1.KEY_BODIES
-    anchor_id: int = struct.field(pytree_node=False)                 # g1.ANCHOR_BODY
-    root_id: int = struct.field(pytree_node=False)                   # g1.ROOT_BODY
+    key_body_ids: tuple[int, ...] = struct.field(pytree_node=False)  # the robot's key bodies
+    anchor_id: int = struct.field(pytree_node=False)                 # its anchor body
+    root_id: int = struct.field(pytree_node=False)                   # its root body
 
     @classmethod
-    def from_motions(cls, motions: Sequence[Mapping[str, Any]],
-                     body_names: Sequence[str] | None = None) -> MotionLibrary:
+    def from_motions(cls, motions: Sequence[Mapping[str, Any]], body_names: Sequence[str] | None = None,
+                     robot: RobotSpec | None = None) -> MotionLibrary:
         """Stack motion dicts (all at one fps). ``body_names`` picks and orders the stored bodies
-        (default: all model bodies); it must contain g1.KEY_BODIES."""
+        (default: all model bodies); it must contain the robot's key bodies. ``robot``: whose
+        joints and bodies (default the G1; a motion with ``joint_names`` is reordered to it)."""
         if not motions:
             raise ValueError("MotionLibrary needs at least one motion")
-        clips = [_validate_motion(m, f"motion {i} ({m.get('clip_name', '?')})", f"clip{i}")
+        spec = robot or g1.SPEC
+        clips = [_validate_motion(m, f"motion {i} ({m.get('clip_name', '?')})", f"clip{i}", spec)
                  for i, m in enumerate(motions)]
         fps = {float(c["fps"][0]) for c in clips}
         if len(fps) != 1:
             raise ValueError(f"motions have different fps {sorted(fps)}")
-        model_bodies = model_body_names()
+        model_bodies = model_body_names(spec)
         stored = tuple(body_names) if body_names is not None else model_bodies
         unknown = [b for b in stored if b not in model_bodies]
         if unknown:
             raise ValueError(f"unknown body name(s) {unknown}; model bodies are {model_bodies}")
-        lacking = [b for b in g1.KEY_BODIES if b not in stored]
+        lacking = [b for b in spec.key_bodies if b not in stored]
         if lacking:
             raise ValueError(f"body_names must include the key bodies; missing {lacking}")
         body_idx = [model_bodies.index(b) for b in stored]
@@ -638,9 +665,9 @@ class MotionLibrary:
             fps=fps.pop(),
             clip_names=tuple(c["clip_name"] for c in clips),
             body_names=stored,
-            key_body_ids=tuple(stored.index(b) for b in g1.KEY_BODIES),
-            anchor_id=stored.index(g1.ANCHOR_BODY),
-            root_id=stored.index(g1.ROOT_BODY),
+            key_body_ids=tuple(stored.index(b) for b in spec.key_bodies),
+            anchor_id=stored.index(spec.anchor_body),
+            root_id=stored.index(spec.root_body),
         )
 
     @property
@@ -651,20 +678,23 @@ class MotionLibrary:
         """Frame count of clip(s) ``clip``."""
         return self.lengths[clip]
 
-    def frame(self, clip: jax.Array | int, t: jax.Array | int) -> MotionFrame:
-        """Frame ``t`` (integer, clipped to [0, length-1]) of clip ``clip``. ``clip`` and ``t`` may
-        be arrays of one shape: the result then has that shape as leading axes."""
+    def frame(self, clip: jax.Array | int, t: jax.Array | int) -> ReferenceFrame:
+        """Frame ``t`` (integer, clipped to [0, length-1]) of clip ``clip``, all stored bodies.
+        ``clip`` and ``t`` may be arrays of one shape: the result then has that shape as leading axes."""
         clip = jnp.asarray(clip, jnp.int32)
         t = jnp.clip(jnp.asarray(t, jnp.int32), 0, self.lengths[clip] - 1)
         i = self.offsets[clip] + t
-        return MotionFrame(
-            joint_pos=self.joint_pos[i],
-            joint_vel=self.joint_vel[i],
-            body_pos_w=self.body_pos_w[i],
-            body_quat_w=self.body_quat_w[i],
-            body_lin_vel_w=self.body_lin_vel_w[i],
-            body_ang_vel_w=self.body_ang_vel_w[i],
-        )
+        return ReferenceFrame(joint_pos=self.joint_pos[i], joint_vel=self.joint_vel[i], pos=self.body_pos_w[i],
+                              quat=self.body_quat_w[i], lin_vel=self.body_lin_vel_w[i],
+                              ang_vel=self.body_ang_vel_w[i])
+
+    def reference(self, gidx: jax.Array | int) -> ReferenceFrame:
+        """The key-body reference frame at a global frame index (rows of the stacked clips)."""
+        kb = jnp.asarray(self.key_body_ids)
+        return ReferenceFrame(
+            joint_pos=self.joint_pos[gidx], joint_vel=self.joint_vel[gidx],
+            pos=self.body_pos_w[gidx][kb], quat=self.body_quat_w[gidx][kb],
+            lin_vel=self.body_lin_vel_w[gidx][kb], ang_vel=self.body_ang_vel_w[gidx][kb])
 
     def sample_frames(self, rng: jax.Array, clips: jax.Array) -> jax.Array:
         """Uniform random frame index in [0, length-1] for each entry of ``clips`` (int32)."""

@@ -1,6 +1,7 @@
 """StableMimic actor-critic networks (flax.linen), Gaussian action helpers, observation normalization.
 
-Observation layout (produced by the environment):
+Observation layout (``obs.ObsLayout``, produced by the environment; the numbers are the G1's
+with the default history of 4, ``obs.LAYOUT``; ``make_networks(layout=...)`` takes another):
 
 * actor obs, 884 = ``HISTORY`` (4) frames x ``FRAME`` (221), frames ordered oldest -> newest; each
   frame is ``[command 64 | get-up slots 64 (always zero) | proprio 93]`` with proprio =
@@ -47,20 +48,24 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.training.acme import running_statistics
+
+from stablemimic_jax.obs import LAYOUT, ObsLayout
 
 Params = Mapping[str, Any]
 NormalizerParams = dict[str, running_statistics.RunningStatisticsState]
 
-HISTORY = 4
-COMMAND_DIM = 64
-GETUP_DIM = 64
-PROPRIO_DIM = 93
-FRAME = COMMAND_DIM + GETUP_DIM + PROPRIO_DIM  # 221
-ACTOR_OBS = HISTORY * FRAME  # 884
-GATE_OBS = HISTORY * PROPRIO_DIM  # 372
-CRITIC_OBS = 1428
-ACTION = 29
+# The default layout's sizes (G1, history 4), kept as names for callers and tests.
+HISTORY = LAYOUT.history  # 4
+COMMAND_DIM = LAYOUT.group_size("command")  # 64
+GETUP_DIM = LAYOUT.group_size("getup")  # 64
+PROPRIO_DIM = LAYOUT.group_size("proprio")  # 93
+FRAME = LAYOUT.frame_size  # 221
+ACTOR_OBS = LAYOUT.actor_size  # 884
+GATE_OBS = LAYOUT.gate_size  # 372
+CRITIC_OBS = LAYOUT.critic_size  # 1428
+ACTION = LAYOUT.num_actions  # 29
 
 GATE_MOTION = 0  # gate weight index of the motion (tracking) expert
 GATE_RECOVERY = 1  # gate weight index of the recovery expert
@@ -72,12 +77,18 @@ PAPER_CRITIC_PARAMS = 896_001
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-def gate_obs_from_actor_obs(obs: jax.Array) -> jax.Array:
-    """Proprio part of the 4 history frames: ``(..., 884) -> (..., 372)``, oldest frame first."""
-    if obs.shape[-1] != ACTOR_OBS:
-        raise ValueError(f"actor obs must have last dim {ACTOR_OBS}, got {obs.shape}")
-    frames = obs.reshape(*obs.shape[:-1], HISTORY, FRAME)
-    return frames[..., COMMAND_DIM + GETUP_DIM:].reshape(*obs.shape[:-1], GATE_OBS)
+def gate_obs_from_actor_obs(obs: jax.Array, layout: ObsLayout = LAYOUT) -> jax.Array:
+    """The gate blocks (proprio) of every history frame: ``(..., 884) -> (..., 372)`` for the
+    default layout, oldest frame first."""
+    if obs.shape[-1] != layout.actor_size:
+        raise ValueError(f"actor obs must have last dim {layout.actor_size}, got {obs.shape}")
+    frames = obs.reshape(*obs.shape[:-1], layout.history, layout.frame_size)
+    idx = layout.gate_frame_indices
+    if np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):  # one contiguous run: a slice
+        picked = frames[..., int(idx[0]):int(idx[0]) + len(idx)]
+    else:
+        picked = frames[..., idx]
+    return picked.reshape(*obs.shape[:-1], layout.gate_size)
 
 
 class MLP(nn.Module):
@@ -122,13 +133,14 @@ class MoEActor(nn.Module):
     gate_hidden: Sequence[int] = (128, 64)
     gate_tau: float = 1.0
     init_std: float = 1.0
+    layout: ObsLayout = LAYOUT
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
         s = POLICY_OUTPUT_SCALE
         mu_motion = MLP(self.expert_hidden, self.action_dim, s, name="motion_expert")(obs)
         mu_recovery = MLP(self.expert_hidden, self.action_dim, s, name="recovery_expert")(obs)
-        logits = MLP(self.gate_hidden, 2, s, name="gate")(gate_obs_from_actor_obs(obs)) / self.gate_tau
+        logits = MLP(self.gate_hidden, 2, s, name="gate")(gate_obs_from_actor_obs(obs, self.layout)) / self.gate_tau
         weights = jax.nn.softmax(logits, axis=-1)
         mean = weights[..., GATE_MOTION:GATE_MOTION + 1] * mu_motion \
             + weights[..., GATE_RECOVERY:GATE_RECOVERY + 1] * mu_recovery
@@ -182,14 +194,18 @@ class Networks:
     init: Callable[[jax.Array], dict[str, Any]]
     actor_apply: Callable[[Params, jax.Array], tuple[jax.Array, jax.Array, dict[str, jax.Array]]]
     critic_apply: Callable[[Params, jax.Array], jax.Array]
+    layout: ObsLayout = LAYOUT
 
 
-def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.0) -> Networks:
-    """Build the ``"moe"`` (StableMimic) or ``"mlp"`` (Single-MLP ablation) actor and the critic."""
+def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.0,
+                  layout: ObsLayout = LAYOUT) -> Networks:
+    """Build the ``"moe"`` (StableMimic) or ``"mlp"`` (Single-MLP ablation) actor and the critic
+    for an observation ``layout`` (default the G1 with a history of 4: ``G1Env.layout``)."""
     if kind == "moe":
-        actor: nn.Module = MoEActor(gate_tau=gate_tau, init_std=init_std)
+        actor: nn.Module = MoEActor(action_dim=layout.num_actions, gate_tau=gate_tau, init_std=init_std,
+                                    layout=layout)
     elif kind == "mlp":
-        actor = MLPActor(init_std=init_std)
+        actor = MLPActor(action_dim=layout.num_actions, init_std=init_std)
     else:
         raise ValueError(f"unknown network kind {kind!r} (expected 'moe' or 'mlp')")
     critic = Critic()
@@ -197,8 +213,8 @@ def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.
     def init(rng: jax.Array) -> dict[str, Any]:
         actor_rng, critic_rng = jax.random.split(rng)
         return {
-            "actor": actor.init(actor_rng, jnp.zeros((1, ACTOR_OBS)))["params"],
-            "critic": critic.init(critic_rng, jnp.zeros((1, CRITIC_OBS)))["params"],
+            "actor": actor.init(actor_rng, jnp.zeros((1, layout.actor_size)))["params"],
+            "critic": critic.init(critic_rng, jnp.zeros((1, layout.critic_size)))["params"],
         }
 
     def actor_apply(params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
@@ -207,7 +223,7 @@ def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.
     def critic_apply(params: Params, obs: jax.Array) -> jax.Array:
         return critic.apply({"params": params["critic"]}, obs)
 
-    return Networks(kind, actor, critic, init, actor_apply, critic_apply)
+    return Networks(kind, actor, critic, init, actor_apply, critic_apply, layout)
 
 
 def param_count(tree: Any) -> int:
@@ -266,15 +282,16 @@ def kl_diag_gaussian(mean_old: jax.Array, log_std_old: jax.Array,
 # Observation normalization (brax running statistics, pmap-free).
 # ---------------------------------------------------------------------------------------------
 
-def init_normalizer_params(std_eps: float = 0.0, mode: str = "welford") -> NormalizerParams:
+def init_normalizer_params(std_eps: float = 0.0, mode: str = "welford", layout: ObsLayout = LAYOUT
+                           ) -> NormalizerParams:
     """Fresh ``{"actor", "critic"}`` running statistics (mean 0, std 1: identity until updated).
 
     ``std_eps`` is added to the variance before the square root (brax semantics); ``mode`` is
     ``"welford"`` (exact running moments) or ``"ema"`` (rsl_rl's EmpiricalNormalization rate).
     """
     return {
-        "actor": running_statistics.init_state(jnp.zeros((ACTOR_OBS,)), std_eps=std_eps, mode=mode),
-        "critic": running_statistics.init_state(jnp.zeros((CRITIC_OBS,)), std_eps=std_eps, mode=mode),
+        "actor": running_statistics.init_state(jnp.zeros((layout.actor_size,)), std_eps=std_eps, mode=mode),
+        "critic": running_statistics.init_state(jnp.zeros((layout.critic_size,)), std_eps=std_eps, mode=mode),
     }
 
 

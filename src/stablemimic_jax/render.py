@@ -65,8 +65,11 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from stablemimic_jax import g1  # noqa: E402
+from stablemimic_jax import physics as P  # noqa: E402
+from stablemimic_jax.robot import RobotSpec  # noqa: E402
 
-DT = g1.CONTROL_DT
+ROBOT = g1.SPEC  # the robot drawn by default (functions take another)
+DT = ROBOT.control_dt
 GHOST_RGBA = (0.30, 0.90, 0.45, 0.35)
 PUSH_RGBA = (0.95, 0.20, 0.15, 1.0)
 STATE_NAMES = ("tracking", "fallen", "recovering", "recovered")
@@ -109,8 +112,8 @@ def _ensure_headless_context() -> None:
     gl_context.GLContext = GLContext
 
 
-def load_model() -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_path(str(g1.scene_xml()))
+def load_model(robot: RobotSpec = ROBOT) -> mujoco.MjModel:
+    return robot.mj_model()
 
 
 def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
@@ -129,8 +132,8 @@ class SceneRenderer:
     def __init__(self, model: mujoco.MjModel | None = None, width: int = 640, height: int = 480,
                  distance: float = DEFAULT_CAMERA["distance"], elevation: float = DEFAULT_CAMERA["elevation"],
                  azimuth: float = DEFAULT_CAMERA["azimuth"], lookat_z: float = DEFAULT_CAMERA["lookat_z"],
-                 ghost_rgba: Sequence[float] = GHOST_RGBA):
-        self.model = model or load_model()
+                 ghost_rgba: Sequence[float] = GHOST_RGBA, robot: RobotSpec = ROBOT):
+        self.model = model or load_model(robot)
         self.width, self.height = int(width), int(height)
         self.renderer = make_renderer(self.model, self.width, self.height)
         self.data = mujoco.MjData(self.model)
@@ -143,7 +146,7 @@ class SceneRenderer:
         self.lookat_z = lookat_z
         self.ghost_rgba = np.asarray(ghost_rgba, np.float32)
         self._pert = mujoco.MjvPerturb()
-        self.torso = self.model.body(g1.ANCHOR_BODY).id
+        self.torso = self.model.body(robot.anchor_body).id
 
     def close(self) -> None:
         self.renderer.close()
@@ -161,7 +164,7 @@ class SceneRenderer:
 
     def render(self, qpos: np.ndarray, ghost_qpos: np.ndarray | None = None,
                lookat_xy: Sequence[float] | None = None, push_world: np.ndarray | None = None) -> np.ndarray:
-        """(H, W, 3) uint8 image of the robot at ``qpos`` (36,), the ghost at ``ghost_qpos``, a red
+        """(H, W, 3) uint8 image of the robot at ``qpos`` (nq,), the ghost at ``ghost_qpos``, a red
         arrow into the torso along ``push_world`` (a world force, any length) when given."""
         self._pose(self.data, qpos)
         xy = qpos[:2] if lookat_xy is None else lookat_xy
@@ -303,21 +306,21 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
 
 
 # ====================================================================== poses
-def qpos_from_motion(m: Mapping[str, Any]) -> np.ndarray:
-    """(T, 36) qpos of a motion dict (``motion.convert`` / ``load_motions``): pelvis pose + joints."""
+def qpos_from_motion(m: Mapping[str, Any], robot: RobotSpec = ROBOT) -> np.ndarray:
+    """(T, nq) qpos of a motion dict (``motion.convert`` / ``load_motions``): root pose + joints."""
     names = [str(b) for b in m["body_names"]]
-    root = names.index(g1.ROOT_BODY)
+    root = names.index(robot.root_body)
     return np.concatenate([m["body_pos_w"][:, root], m["body_quat_w"][:, root], m["joint_pos"]], axis=1).astype(np.float64)
 
 
 def qpos_from_csv(frames: np.ndarray) -> np.ndarray:
-    """(T, 36) qpos of LAFAN1-G1 CSV rows (xyz, quat xyzw, 29 joints): quaternion to wxyz."""
+    """(T, 36) qpos of LAFAN1-G1 CSV rows (xyz, quat xyzw, the G1's joints): quaternion to wxyz."""
     f = np.asarray(frames, np.float64)
     return np.concatenate([f[:, :3], f[:, 6:7], f[:, 3:6], f[:, 7:]], axis=1)
 
 
 def qpos_from_reference(ref, frames: np.ndarray) -> np.ndarray:
-    """(len(frames), 36) qpos of an ``evaluation.Reference`` at the given frames."""
+    """(len(frames), nq) qpos of an ``evaluation.Reference`` at the given frames."""
     from stablemimic_jax.evaluation import ROOT
 
     q = ref.key_quat[frames, ROOT].astype(np.float64)
@@ -328,7 +331,7 @@ def qpos_from_reference(ref, frames: np.ndarray) -> np.ndarray:
 def qpos_strip(path: str | os.PathLike | None, clips: Sequence[np.ndarray], n: int = 8, width: int = 240,
                height: int = 320, model: mujoco.MjModel | None = None, labels: Sequence[str] | None = None,
                **camera) -> np.ndarray:
-    """One row of ``n`` evenly spaced frames per clip (``(T, 36)`` qpos arrays), rows stacked; the
+    """One row of ``n`` evenly spaced frames per clip (``(T, nq)`` qpos arrays), rows stacked; the
     camera looks at each frame's root xy. Saved to ``path`` when given; returns the image."""
     rows = []
     with SceneRenderer(model, width, height, **camera) as sr:
@@ -422,9 +425,9 @@ class Rollout:
     kind: str                 # "moe", "mlp", "zero"
     clip: str
     time: np.ndarray          # (T,) s from the start frame
-    qpos: np.ndarray          # (T, 36)
-    qvel: np.ndarray          # (T, 35)
-    ref_qpos: np.ndarray      # (T, 36) command reference at the frame each observation showed
+    qpos: np.ndarray          # (T, nq)
+    qvel: np.ndarray          # (T, nv)
+    ref_qpos: np.ndarray      # (T, nq) command reference at the frame each observation showed
     cmd_frame: np.ndarray     # (T,)
     gate: np.ndarray          # (T, 2) gate weights of the action taken at frame k (last repeated); NaN if not MoE
     push_on: np.ndarray       # (T,) bool: the force acts during the step leaving frame k
@@ -493,13 +496,7 @@ def push_rollout(policy: Any = "random-moe", command: str | os.PathLike | Mappin
         push_on[pobj.step:min(T, pobj.step + pobj.steps)] = True
         if pobj.step < T:
             # the runner fixes the world direction from the torso yaw at the onset frame
-            from stablemimic_jax.evaluation import _yaw
-
-            tq = _torso_quat(runner.model, rec["qpos"][pobj.step])
-            yaw = _yaw(tq)
-            c, s = np.cos(yaw), np.sin(yaw)
-            dx, dy = pobj.direction
-            force[push_on] = pobj.magnitude * np.array([c * dx - s * dy, s * dx + c * dy, 0.0])
+            force[push_on] = pobj.world_force(_torso_quat(runner.model, rec["qpos"][pobj.step], runner.robot))
     fallen = ev.fallen(rec["root_pos"], rec["root_quat"])
     fallen[0] = False
     summary = ev.analyze_recovery(rec, ref, pobj or ev.Push(0, 0, (1.0, 0.0), 0.0))
@@ -513,11 +510,11 @@ def push_rollout(policy: Any = "random-moe", command: str | os.PathLike | Mappin
                    rec=rec, motion=m, divergence=rec["divergence"])
 
 
-def _torso_quat(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
+def _torso_quat(model: mujoco.MjModel, qpos: np.ndarray, robot: RobotSpec = ROBOT) -> np.ndarray:
     d = mujoco.MjData(model)
     d.qpos[:] = qpos
-    mujoco.mj_kinematics(model, d)
-    return d.xquat[model.body(g1.ANCHOR_BODY).id].copy()
+    P.mj_kinematics(model, d)
+    return d.xquat[model.body(robot.anchor_body).id].copy()
 
 
 def state_labels(fallen: np.ndarray, recovery_frame: int | None) -> list[str]:
@@ -607,7 +604,7 @@ def render_rollout(ro: Rollout, out: str | os.PathLike | None = None, width: int
 
 
 # ====================================================================== reward terms / plots
-def kernel_terms(ro: Rollout, kernel=None) -> dict[str, np.ndarray]:
+def kernel_terms(ro: Rollout, kernel=None, robot: RobotSpec = ROBOT) -> dict[str, np.ndarray]:
     """The env's tracking kernel (``env.tracking_kernel``, full root position) of every rollout
     frame against the command frame it was shown: ``K`` (normalized by the total weight, in
     [0, 1]), the six per-family terms ``exp(-e / sigma^2)``, and ``reward_tracking`` =
@@ -618,33 +615,27 @@ def kernel_terms(ro: Rollout, kernel=None) -> dict[str, np.ndarray]:
 
     from stablemimic_jax import env as E
     from stablemimic_jax.config import EnvConfig
+    from stablemimic_jax.evaluation import Reference
 
     if ro.motion is None:
         raise ValueError("kernel_terms needs the command motion dict (Rollout.motion)")
     cfg = EnvConfig().rewards
     kc = kernel or cfg.kernel
-    model = load_model()
+    model = load_model(robot)
     d = mujoco.MjData(model)
-    kb = np.array([model.body(n).id for n in g1.KEY_BODIES])
-    root = model.body(g1.ROOT_BODY).id
+    kb = np.array([model.body(n).id for n in robot.key_bodies])
+    root = model.body(robot.root_body).id
     arrays = {k: [] for k in ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com")}
     for qp, qv in zip(ro.qpos, ro.qvel):
         d.qpos[:], d.qvel[:] = qp, qv
-        mujoco.mj_kinematics(model, d)
-        mujoco.mj_comPos(model, d)
-        mujoco.mj_comVel(model, d)
+        P.mj_positions_and_velocities(model, d)
         for k in arrays:
             arrays[k].append(np.array(getattr(d, k), np.float32))
     st = {k: jnp.asarray(np.stack(v)) for k, v in arrays.items()}
-    m = ro.motion
-    names = [str(b) for b in m["body_names"]]
-    mk = [names.index(b) for b in g1.KEY_BODIES]
-    f = ro.cmd_frame
-    ref = {"joint_pos": m["joint_pos"][f], "joint_vel": m["joint_vel"][f], "pos": m["body_pos_w"][f][:, mk],
-           "quat": m["body_quat_w"][f][:, mk], "lin_vel": m["body_lin_vel_w"][f][:, mk],
-           "ang_vel": m["body_ang_vel_w"][f][:, mk]}
-    ref = {k: jnp.asarray(v, jnp.float32) for k, v in ref.items()}
-    anchor = g1.KEY_BODIES.index(g1.ANCHOR_BODY)
+    # the command frames the rollout showed, as the env's reference frames (key bodies)
+    ref = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32),
+                       Reference.from_motion(ro.motion, robot).frame(ro.cmd_frame))
+    anchor = robot.anchor_key
 
     @jax.jit
     @jax.vmap

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from stablemimic_jax.config import RewardConfig
 
 TRACKING, RECOVERY, TRANSITION = 0, 1, 2  # regime ids (env.py re-exports them)
+REGIME_NAMES = ("tracking", "recovery", "transition")  # indexed by the regime ids
 
 
 class RewardContext(NamedTuple):

@@ -1,0 +1,443 @@
+"""The PPO learner of one config: training state, optimizer and the compiled rollout / update.
+
+One iteration is ``train_step = update . rollout`` (Brax / purejaxrl style), each phase a named
+method:
+
+  rollout(ts):  lax.scan over ``rollout_steps`` control steps of all envs (vmapped G1Env.step,
+                sampler broadcast): normalize obs with the current running statistics, actor ->
+                Gaussian (mean, log_std) -> sampled action, critic -> value; store obs, critic obs,
+                action, log-prob, mean, log-std, value, reward, done, truncation and the privileged
+                gate target / regime / transition flags of the step. Bootstrap value V(s_T).
+  update(ts, traj):
+    ``_advantages``  GAE (failures cut, time-outs bootstrapped with the critic's value of the
+                     final pre-reset observation, valued during the rollout) -> ``PPOBatch``;
+    ``_epochs``      ``epochs`` x ``minibatches`` (nested lax.scan; minibatches split the ENV
+                     axis, env indices reshuffled every epoch, whole time sequences kept) of
+                     ``ppo_loss`` with adam + grad-norm clip, the learning rate adapted from each
+                     minibatch's approx KL (rsl_rl rule, the lr lives in the optimizer state
+                     through ``optax.inject_hyperparams``);
+    sampler          failure-adaptive sampler update from the episodes that finished in the
+                     rollout; normalizer update with the rollout obs (after the epochs by default,
+                     see ``PPOConfig.normalize_before_update``);
+    ``_guard``       a non-finite update is skipped (state kept, the skip reported);
+    ``_metrics``     rollout, episode, reward-term, regime, gate and loss means.
+
+Python API:
+  cfg = config.make_config("moe", size="smoke", overrides=["ppo.entropy_coef=0.01"])
+  trainer = Trainer(cfg)            # validates config, loads motions, builds env/networks (no compile)
+  ts = trainer.init()               # TrainingState (jit of the vmapped reset)
+  ts, traj = trainer.rollout(ts)    # compiled on first call; ``trainer.compile_s`` records the time
+  ts, metrics = trainer.update(ts, traj)
+  ts, metrics = trainer.train_step(ts)  # the fused single jit
+
+The host loop with logging and checkpoints is ``stablemimic_jax.train.train``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+import warnings
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from stablemimic_jax import g1
+from stablemimic_jax import networks as N
+from stablemimic_jax.checkpoint import all_finite, restore_checkpoint
+from stablemimic_jax.config import TrainConfig, validate_config
+from stablemimic_jax.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
+from stablemimic_jax.rewards import REGIME_NAMES
+from stablemimic_jax.runctl import GUARD_METRIC
+from stablemimic_jax.sampler import SamplerState, update_from_rollout
+
+# Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
+# to average" stays visible in metrics.csv (TensorBoard skips non-finite values).
+_mean_or_nan = functools.partial(masked_mean, empty=float("nan"))
+
+
+# ====================================================================== state
+@struct.dataclass
+class TrainingState:
+    """Everything a run needs to continue exactly (all leaves are arrays; checkpointed whole)."""
+
+    params: Any               # {"actor": ..., "critic": ...}
+    opt_state: Any            # optax state; the adaptive lr is opt_state.hyperparams["learning_rate"]
+    normalizer: Any           # {"actor", "critic"} running statistics
+    sampler: SamplerState     # failure-adaptive reset sampler
+    env_state: Any            # batched G1Env State (num_envs leading axis)
+    lr: jax.Array             # () current learning rate (mirror of the optimizer's hyperparameter)
+    iteration: jax.Array      # () int32 completed iterations
+    env_steps: jax.Array      # (2,) int32 [high, low] env steps = high * 2**30 + low (no int64 on jax)
+    rng: jax.Array            # PRNG key (raw uint32)
+
+
+_STEP_BASE = 1 << 30
+
+
+def env_steps_of(ts: TrainingState) -> int:
+    hi, lo = (int(v) for v in np.asarray(jax.device_get(ts.env_steps)))
+    return hi * _STEP_BASE + lo
+
+
+def _add_env_steps(c: jax.Array, n: int) -> jax.Array:
+    lo = c[1] + n
+    return jnp.stack([c[0] + lo // _STEP_BASE, lo % _STEP_BASE]).astype(jnp.int32)
+
+
+class Transition(NamedTuple):
+    """Time-major rollout ``(T, B, ...)``; ``bootstrap_value`` is ``(B,)``."""
+
+    obs: jax.Array
+    critic_obs: jax.Array
+    actions: jax.Array
+    log_prob: jax.Array
+    mean: jax.Array
+    log_std: jax.Array        # (T, B, 1)
+    values: jax.Array
+    truncation_values: jax.Array  # V(final pre-reset critic obs) of each step (time-out bootstrap)
+    rewards: jax.Array
+    dones: jax.Array
+    truncations: jax.Array
+    gate_target: jax.Array    # (T, B, 2)
+    regime: jax.Array
+    is_transition: jax.Array
+    motion_weight: jax.Array  # (T, B) gate weight of the motion expert (1 for the MLP actor)
+    info: dict                # per-step scalars used by metrics and the sampler update
+    bootstrap_value: jax.Array
+
+
+_INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
+              "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin")
+
+
+def _strong(tree):
+    """Drop weak types so that restored checkpoints match the compiled signatures exactly."""
+    return jax.tree.map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, tree)
+
+
+# ====================================================================== optimizer
+def clip_each_network(max_norm: float) -> optax.GradientTransformation:
+    """``clip_by_global_norm`` applied to each top-level subtree (``"actor"``, ``"critic"``) on its
+    own: the critic's large value-loss gradients do not shrink the actor's step."""
+    inner = optax.clip_by_global_norm(max_norm)
+
+    def update(updates, state, params=None):
+        del params
+        return {k: inner.update(v, inner.init(v))[0] for k, v in updates.items()}, state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
+def make_optimizer(max_grad_norm: float, learning_rate: float, grad_clip: str = "per_network"
+                    ) -> optax.GradientTransformation:
+    clip = clip_each_network if grad_clip == "per_network" else optax.clip_by_global_norm
+
+    def chain(learning_rate):
+        return optax.chain(clip(max_grad_norm), optax.adam(learning_rate))
+
+    return optax.inject_hyperparams(chain)(learning_rate=learning_rate)
+
+
+class _Compiled:
+    """A jitted function compiled ahead of time on its first call (compile time recorded)."""
+
+    def __init__(self, fn: Callable, donate: tuple[int, ...], name: str):
+        self.name = name
+        self._jit = jax.jit(fn, donate_argnums=donate)
+        self._exe = None
+        self.compile_s: float | None = None
+
+    def __call__(self, *args):
+        if self._exe is None:
+            t0 = time.perf_counter()
+            self._exe = self._jit.lower(*args).compile()
+            self.compile_s = time.perf_counter() - t0
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+            return self._exe(*args)
+
+
+# ====================================================================== motions / trainer
+def load_libraries(cfg: TrainConfig):
+    """Command and get-up MotionLibrary (key bodies only). Raises MotionFormatError on bad files."""
+    from stablemimic_jax.motion import MOTION_ARRAYS, MotionLibrary, load_motions, segment_getups
+
+    def lib(paths, segment=False):
+        motions = load_motions(list(paths))
+        if segment:  # each segment its own clip (clip_frames then truncates the segments)
+            motions, _ = segment_getups(motions)
+        if cfg.clip_frames:
+            motions = [{k: (v[:cfg.clip_frames] if k in MOTION_ARRAYS else v) for k, v in m.items()}
+                       for m in motions]
+        return MotionLibrary.from_motions(motions, body_names=g1.KEY_BODIES)
+
+    return lib(cfg.motions), lib(cfg.getup_motions, cfg.segment_getups)
+
+
+class Trainer:
+    """Env, networks, optimizer and the compiled rollout / update / train_step of one config."""
+
+    def __init__(self, cfg: TrainConfig, command=None, getup=None):
+        validate_config(cfg)
+        from stablemimic_jax.env import G1Env  # heavy import (mujoco / mjx)
+
+        self.cfg = cfg
+        # Data parallel: environments (and with them every minibatch) are split over a 1-D device
+        # mesh; params, optimizer, normalizer and sampler are replicated. The update is written
+        # for the global batch, so XLA's partitioner inserts the gradient all-reduce: a run on N
+        # devices computes the same update as one device with the same total batch.
+        if cfg.devices > 1:
+            devs = jax.devices()
+            if len(devs) < cfg.devices:
+                raise ValueError(f"--devices {cfg.devices} asked for, but jax sees {len(devs)} device(s): {devs}")
+            self.mesh = Mesh(np.array(devs[:cfg.devices]), ("envs",))
+        else:
+            self.mesh = None
+        if command is None or getup is None:
+            command, getup = load_libraries(cfg)
+        self.env = G1Env(command, getup, cfg.env)
+        p = cfg.ppo
+        self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=self.env.layout)
+        self.optimizer = make_optimizer(p.max_grad_norm, p.learning_rate, p.grad_clip)
+        self.loss_config = p.loss_config()
+        self._vreset = jax.vmap(self.env.reset, in_axes=(0, None))
+        self._vstep = jax.vmap(self.env.step, in_axes=(0, 0, None, 0))
+        self._init = _Compiled(self._init_fn, (), "init")
+        self.rollout = _Compiled(self._rollout_fn, (0,), "rollout")
+        self.update = _Compiled(self._update_fn, (0,), "update")
+        self.train_step = _Compiled(self._train_step_fn, (0,), "train_step")
+        self._warm = _Compiled(self._warm_fn, (0,), "normalizer_warmup")
+
+    # ------------------------------------------------------------------ sharding
+    def _shard(self, tree, axis: int):
+        """Constrain every leaf with more than `axis` dims to be split along `axis` over devices."""
+        if self.mesh is None:
+            return tree
+
+        def one(x):
+            spec = PartitionSpec(*([None] * axis), "envs") if x.ndim > axis else PartitionSpec()
+            return jax.lax.with_sharding_constraint(x, NamedSharding(self.mesh, spec))
+        return jax.tree.map(one, tree)
+
+    # ------------------------------------------------------------------ init
+    def init_params(self, seed: int | None = None):
+        """Network params only (no env compile): for summaries and dry runs."""
+        key = jax.random.PRNGKey(self.cfg.seed if seed is None else seed)
+        return self.networks.init(jax.random.split(key, 3)[0])
+
+    def _init_fn(self, key):
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        params = self.networks.init(k_net)
+        opt_state = self.optimizer.init(params)
+        sampler = self.env.init_sampler()
+        env_state = self._shard(self._vreset(jax.random.split(k_env, self.cfg.ppo.num_envs), sampler), 0)
+        # Identity statistics here; `init` then warms them up on one rollout (seeding them from
+        # the reset observations alone would give the all-zero last-action dims a 0.01 std).
+        norm = N.init_normalizer_params(std_eps=self.cfg.ppo.normalizer_std_eps, layout=self.env.layout)
+        ts = TrainingState(params=params, opt_state=opt_state, normalizer=norm, sampler=sampler,
+                           env_state=env_state, lr=jnp.asarray(self.cfg.ppo.learning_rate, jnp.float32),
+                           iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros(2, jnp.int32), rng=k_run)
+        return _strong(ts)
+
+    def init(self, seed: int | None = None, warmup: bool | None = None) -> TrainingState:
+        """Fresh TrainingState; with ``ppo.normalizer_warmup`` the observation statistics are
+        first gathered on one rollout (as rsl_rl's normalizer already holds statistics at its
+        first update), so the first update does not learn on identity-normalized observations."""
+        ts = self._init(jax.random.PRNGKey(self.cfg.seed if seed is None else seed))
+        if self.cfg.ppo.normalizer_warmup if warmup is None else warmup:
+            ts = self.warmup_normalizer(ts)
+        return ts
+
+    def warmup_normalizer(self, ts: TrainingState) -> TrainingState:
+        """One rollout (counted in env_steps, not an iteration) whose observations seed the
+        running statistics; the env states continue from where it ended."""
+        ts, traj = self.rollout(ts)
+        return self._warm(ts, traj)
+
+    def _warm_fn(self, ts: TrainingState, traj: "Transition") -> TrainingState:
+        p = self.cfg.ppo
+        return _strong(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs),
+                                  env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps)))
+
+    def abstract_state(self) -> TrainingState:
+        """Shapes/dtypes of a TrainingState (restore target), without compiling anything."""
+        return jax.eval_shape(self._init_fn, jax.random.PRNGKey(0))
+
+    # ------------------------------------------------------------------ rollout
+    def _policy(self, params, norm, obs, critic_obs, key):
+        nets = self.networks
+        c = self.cfg.ppo.obs_clip
+        mean, log_std, aux = nets.actor_apply(params, N.normalize(obs, norm["actor"], c))
+        value = nets.critic_apply(params, N.normalize(critic_obs, norm["critic"], c))
+        action = N.sample(key, mean, log_std)
+        lp = N.log_prob(mean, log_std, action)
+        w = aux["gate_weights"][..., N.GATE_MOTION] if "gate_weights" in aux else jnp.ones(mean.shape[:-1])
+        return action, lp, mean, jnp.broadcast_to(log_std, mean.shape[:-1] + (1,)), value, w
+
+    def _rollout_fn(self, ts: TrainingState):
+        rng, k_roll, k_pool = jax.random.split(ts.rng, 3)
+        params, norm, sampler = ts.params, ts.normalizer, ts.sampler
+        # Reset pool: one fresh (sampler-drawn) reset per env for this rollout; an episode that
+        # ends takes its env's pool state, so no reset is recomputed inside every step.
+        pool = self._shard(self._vreset(jax.random.split(k_pool, self.cfg.ppo.num_envs), sampler), 0)
+
+        def body(env_state, key):
+            action, lp, mean, log_std, value, w = self._policy(params, norm, env_state.obs,
+                                                               env_state.critic_obs, key)
+            nxt = self._shard(self._vstep(env_state, action, sampler, pool), 0)
+            info = nxt.info
+            final_value = self.networks.critic_apply(
+                params, N.normalize(info["final_critic_obs"], norm["critic"], self.cfg.ppo.obs_clip))
+            out = dict(obs=env_state.obs, critic_obs=env_state.critic_obs, actions=action, log_prob=lp,
+                       mean=mean, log_std=log_std, values=value, truncation_values=final_value,
+                       rewards=nxt.reward, dones=nxt.done,
+                       truncations=nxt.truncation, gate_target=info["gate_target"], regime=info["regime"],
+                       is_transition=info["is_transition"], motion_weight=w,
+                       info={k: info[k] for k in _INFO_KEYS})
+            return nxt, out
+
+        keys = jax.random.split(k_roll, self.cfg.ppo.rollout_steps)
+        env_state, out = jax.lax.scan(body, ts.env_state, keys)
+        boot = self.networks.critic_apply(params, N.normalize(env_state.critic_obs, norm["critic"],
+                                                               self.cfg.ppo.obs_clip))
+        traj = Transition(bootstrap_value=boot, **out)
+        return _strong(ts.replace(env_state=env_state, rng=rng)), traj
+
+    # ------------------------------------------------------------------ update
+    def _update_fn(self, ts: TrainingState, traj: Transition):
+        """GAE -> epochs of minibatches -> sampler (and normalizer) update -> NaN guard -> metrics."""
+        p = self.cfg.ppo
+        rng, k_epochs = jax.random.split(ts.rng)
+        batch = self._advantages(traj)
+        new_norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs)
+        norm = new_norm if p.normalize_before_update else ts.normalizer
+        params, opt_state, lm = self._epochs(ts.params, ts.opt_state, norm, batch, k_epochs)
+        # failure-adaptive sampler: failures credited to the phase bin where they happened
+        sampler = update_from_rollout(ts.sampler, traj.info, self.cfg.env.reset.failure_ema)
+        ok, (params, opt_state, new_norm, sampler) = self._guard(
+            lm, (params, opt_state, new_norm, sampler), (ts.params, ts.opt_state, ts.normalizer, ts.sampler))
+        lr = opt_state.hyperparams["learning_rate"]
+        metrics = self._metrics(traj, lm, lr)
+        metrics[GUARD_METRIC] = 1.0 - ok.astype(jnp.float32)
+        ts = ts.replace(params=params, opt_state=opt_state, normalizer=new_norm, sampler=sampler, lr=lr,
+                        iteration=ts.iteration + 1,
+                        env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps), rng=rng)
+        return _strong(ts), metrics
+
+    def _advantages(self, traj: Transition) -> PPOBatch:
+        """GAE over the rollout (failures cut, time-outs bootstrapped) -> the PPO batch."""
+        p = self.cfg.ppo
+        terminal = traj.dones * (1.0 - traj.truncations)
+        advantages, targets = gae(traj.rewards, traj.values, traj.bootstrap_value, terminal, traj.truncations,
+                                  traj.truncation_values, p.gamma, p.lam)
+        return PPOBatch(actor_obs=traj.obs, critic_obs=traj.critic_obs, actions=traj.actions,
+                        log_prob=traj.log_prob, mean=traj.mean, log_std=traj.log_std, advantages=advantages,
+                        value_targets=targets, values=traj.values, gate_target=traj.gate_target,
+                        regime=traj.regime, dones=traj.dones, is_transition=traj.is_transition)
+
+    def _epochs(self, params, opt_state, norm, batch: PPOBatch, key):
+        """``epochs`` passes of ``minibatches`` env-axis minibatches; (params, opt_state, per-step metrics)."""
+        p = self.cfg.ppo
+        B, M = p.num_envs, p.minibatches
+        grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+
+        def minibatch(carry, idx):
+            params, opt_state = carry
+            mb = self._shard(jax.tree.map(lambda x: jnp.take(x, idx, axis=1), batch), 1)
+            (_, m), grads = grad_fn(params, self.networks, norm, mb, self.loss_config)
+            lr = opt_state.hyperparams["learning_rate"]
+            if p.schedule == "adaptive":  # rsl_rl: KL of this minibatch sets the lr of this step
+                lr = adaptive_lr(lr, m["approx_kl"], p.desired_kl, p.lr_min, p.lr_max)
+            opt_state = opt_state._replace(hyperparams={**opt_state.hyperparams, "learning_rate": lr})
+            updates, opt_state = self.optimizer.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            g_actor, g_critic = optax.tree.norm(grads["actor"]), optax.tree.norm(grads["critic"])
+            m = dict(m, lr=lr, grad_norm=jnp.sqrt(g_actor ** 2 + g_critic ** 2), grad_norm_actor=g_actor,
+                     grad_norm_critic=g_critic)
+            return (params, opt_state), m
+
+        def epoch(carry, key):
+            # A global permutation, the same for any device count (gathers cross devices).
+            idx = jax.random.permutation(key, B).reshape(M, B // M)
+            return jax.lax.scan(minibatch, carry, idx)
+
+        (params, opt_state), lm = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, p.epochs))
+        return params, opt_state, lm
+
+    @staticmethod
+    def _guard(lm: dict, new, old):
+        """NaN guard: a non-finite update (loss, grads -> params, optimizer, normalizer) is
+        skipped, the state kept as it was (``old``) and the skip reported; the host loop stops a
+        run after ``max_nonfinite`` skips in a row and never saves non-finite state. ``new`` /
+        ``old``: (params, opt_state, normalizer, sampler). Returns (ok, kept)."""
+        ok = (all_finite(new[:3]) & jnp.isfinite(jnp.mean(lm["loss"])) & jnp.isfinite(jnp.mean(lm["grad_norm"])))
+        return ok, jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+    def _metrics(self, traj: Transition, lm: dict, lr) -> dict:
+        """Means of the rollout (episodes, reward terms per regime, gate weights) and the epochs."""
+        info = traj.info
+        done = traj.dones > 0
+        m = {
+            "rollout/reward": jnp.mean(traj.rewards),
+            "rollout/reward_task": jnp.mean(info["reward_task"]),
+            "rollout/value": jnp.mean(traj.values),
+            "episode/finished": jnp.sum(done.astype(jnp.float32)),
+            "episode/length": _mean_or_nan(info["episode_length"].astype(jnp.float32), done),
+            "episode/return": _mean_or_nan(info["episode_return"], done),
+            "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
+            "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
+            "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
+        }  # recovery successes and time-outs: term/recovery_success, term/time_out below
+        # Episode length by the regime the episode started in (tracking / recovery reset).
+        for lib, name in ((0, "tracking"), (1, "recovery")):
+            m[f"episode/length_{name}"] = _mean_or_nan(info["episode_length"].astype(jnp.float32),
+                                                      done & (info["start_library"] == lib))
+        # Why episodes ended (and recovery successes), counted over the rollout.
+        for cause, flag in info["termination"].items():
+            m[f"term/{cause}"] = jnp.sum(flag.astype(jnp.float32))
+        # Every reward term's mean per step (x dt already), overall and per regime.
+        for term, value in info["reward_terms"].items():
+            m[f"reward/{term}"] = jnp.mean(value)
+            for k, name in enumerate(REGIME_NAMES):
+                m[f"reward_{name}/{term}"] = _mean_or_nan(value, traj.regime == k)
+        for k, name in enumerate(REGIME_NAMES):
+            in_k = traj.regime == k
+            m[f"regime/frac_{name}"] = jnp.mean(in_k.astype(jnp.float32))
+            if self.cfg.actor == "moe":
+                m[f"gate/motion_weight_{name}"] = _mean_or_nan(traj.motion_weight, in_k)
+        if self.cfg.actor == "moe":
+            # By gate target instead of regime: recovered-like recovery resets carry target (1, 0),
+            # so the recovery-regime mean mixes both targets.
+            m["gate/motion_weight_target_recovery"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 1] > 0.5)
+            m["gate/motion_weight_target_motion"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 0] > 0.5)
+        for k in ("loss", "surrogate", "value", "entropy", "gate_ce", "gate_consistency", "expert_alignment"):
+            m[f"loss/{k}"] = jnp.mean(lm[k])
+        m["ppo/approx_kl"] = jnp.mean(lm["approx_kl"])
+        m["ppo/clip_fraction"] = jnp.mean(lm["clip_fraction"])
+        m["ppo/std"] = jnp.mean(lm["std"])
+        m["ppo/grad_norm"] = jnp.mean(lm["grad_norm"])
+        m["ppo/grad_norm_actor"] = jnp.mean(lm["grad_norm_actor"])
+        m["ppo/grad_norm_critic"] = jnp.mean(lm["grad_norm_critic"])
+        m["ppo/lr"] = lr
+        return m
+
+    # ------------------------------------------------------------------ fused
+    def _train_step_fn(self, ts: TrainingState):
+        ts, traj = self._rollout_fn(ts)
+        return self._update_fn(ts, traj)
+
+    @property
+    def compile_s(self) -> dict[str, float]:
+        return {c.name: c.compile_s for c in (self._init, self.rollout, self.update, self.train_step, self._warm)
+                if c.compile_s is not None}
+
+    # ------------------------------------------------------------------ checkpoints
+    def restore(self, path: str | os.PathLike) -> TrainingState:
+        return restore_checkpoint(path, self.abstract_state())
