@@ -192,10 +192,11 @@ def recovery_rule(horizon_s: float) -> str:
 
 def tracking(args, policy_spec, refs, out: Path) -> dict:
     from stablemimic_jax import evaluation as ev
+    from stablemimic_jax.eval_pool import run_tasks
 
     tasks = [("tracking", i, {"max_seconds": args.max_seconds}) for i in range(len(refs))]
     print(f"[tracking] {len(tasks)} clip(s), {sum(r.length for r in refs)} frames", file=sys.stderr)
-    res = ev.run_tasks(policy_spec, refs, tasks, args.workers, tmp_dir=out, log_dir=out)
+    res = run_tasks(policy_spec, refs, tasks, args.workers, tmp_dir=out, log_dir=out)
     rows = [r["summary"] for r in res]
     keys = ("mpbpe", "mpbpe_13", "mjae", "mjave", "accel", "accel_13")
     good = [r for r in res if not r["summary"]["diverged"]]  # diverged clips: out of every mean
@@ -226,6 +227,7 @@ def tracking(args, policy_spec, refs, out: Path) -> dict:
 
 def recovery(args, policy_spec, refs, out: Path) -> dict:
     from stablemimic_jax import evaluation as ev
+    from stablemimic_jax.eval_pool import run_tasks
 
     dist = ev.load_disturbances(args.disturbances)
     trials = dist["trials"][: args.trials] if args.trials else dist["trials"]
@@ -233,7 +235,7 @@ def recovery(args, policy_spec, refs, out: Path) -> dict:
     tasks = [("recovery", t, {"command": args.command, "horizon_s": horizon}) for t in trials]
     print(f"[recovery] {len(tasks)} trial(s), command {args.command}, horizon {horizon:g} s after the push",
           file=sys.stderr)
-    res = ev.run_tasks(policy_spec, refs, tasks, args.workers, tmp_dir=out, log_dir=out)
+    res = run_tasks(policy_spec, refs, tasks, args.workers, tmp_dir=out, log_dir=out)
     rows = [r["summary"] for r in res]
     windows = [r["window"] for r in res]
     for r in res:

@@ -18,7 +18,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from stablemimic_jax import motion
+from stablemimic_jax import getup_segments, motion, motion_io
 
 
 def _convert_files(files: Sequence[Path]) -> list[motion.Motion]:
@@ -30,21 +30,21 @@ def _convert_files(files: Sequence[Path]) -> list[motion.Motion]:
         csv = motion.load_csv(f)
         m = motion.convert(csv, name=f.stem)
         n = len(m["joint_pos"])
-        print(f"{f.stem:<28} {len(csv):>9} {n:>10} {(n - 1) / motion.MOTION_FPS:>10.2f} "
+        print(f"{f.stem:<28} {len(csv):>9} {n:>10} {(n - 1) / motion_io.MOTION_FPS:>10.2f} "
               f"{time.perf_counter() - t0:>7.2f}")
         motions.append(m)
     return motions
 
 
 def _write(path: Path, motions: list[motion.Motion]) -> None:
-    motion.save_library_npz(path, motions)
+    motion_io.save_library_npz(path, motions)
     frames = sum(len(m["joint_pos"]) for m in motions)
-    print(f"wrote {path}: {len(motions)} clips, {frames} frames at {motion.MOTION_FPS:g} Hz")
+    print(f"wrote {path}: {len(motions)} clips, {frames} frames at {motion_io.MOTION_FPS:g} Hz")
 
 
 def _run(args: argparse.Namespace) -> None:
     if args.csv:
-        files = [f for p in args.csv for f in motion.find_csvs(p)]
+        files = [f for p in args.csv for f in motion_io.find_csvs(p)]
         names = [f.stem for f in files]
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
@@ -64,12 +64,12 @@ def _run(args: argparse.Namespace) -> None:
         converted[subset] = _convert_files([lafan / f"{n}.csv" for n in names])
         _write(args.out_dir / f"{subset}.npz", converted[subset])
     print("[getup segments]")
-    segments, table = motion.segment_getups(converted["getup"])
+    segments, table = getup_segments.segment_getups(converted["getup"])
     _write(args.out_dir / "getup_segments.npz", segments)
     md = args.out_dir / "getup_segments.md"
-    text = motion.segment_table_markdown(table)
+    text = getup_segments.segment_table_markdown(table)
     md.write_text(text, encoding="utf-8")
-    total = motion.segment_table(table)[-1]
+    total = getup_segments.segment_table(table)[-1]
     print(f"wrote {md}: {total['count']} segments, {total['min_s']:.2f}-{total['max_s']:.2f} s "
           f"(mean {total['mean_s']:.2f} s), prone/supine/other {total['prone']}/{total['supine']}/"
           f"{total['other']}")

@@ -51,7 +51,7 @@ from stablemimic_jax import checkpoint as C
 from stablemimic_jax import config as Cfg
 from stablemimic_jax import train as T
 from stablemimic_jax import trainer as TR
-from stablemimic_jax.motion import MotionFormatError
+from stablemimic_jax.motion_io import MotionFormatError
 from stablemimic_jax.runctl import Interrupted, TrainingError
 
 

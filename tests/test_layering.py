@@ -22,7 +22,8 @@ def _run(code: str) -> subprocess.CompletedProcess:
 def test_evaluator_export_and_checkpoint_io_do_not_import_the_trainer():
     code = (
         "import sys\n"
-        "import stablemimic_jax.evaluation, stablemimic_jax.export, stablemimic_jax.checkpoint as C\n"
+        "import stablemimic_jax.evaluation, stablemimic_jax.eval_pool, stablemimic_jax.export\n"
+        "import stablemimic_jax.checkpoint as C\n"
         "from stablemimic_jax.config import config_to_dict, make_config\n"
         "cfg = make_config('moe', 'smoke')\n"
         "assert C.config_from_dict(config_to_dict(cfg)) == cfg  # what reading a checkpoint's config runs\n"
@@ -36,9 +37,32 @@ def test_evaluator_export_and_checkpoint_io_do_not_import_the_trainer():
 def test_config_and_checkpoint_sources_name_no_trainer_import():
     """No lazy ``from stablemimic_jax.train(er) import`` hides inside a function either."""
     src = REPO / "src" / "stablemimic_jax"
-    for name in ("config.py", "checkpoint.py", "paths.py", "export.py", "evaluation.py", "losses.py", "runlog.py"):
+    for name in ("config.py", "checkpoint.py", "paths.py", "export.py", "evaluation.py", "eval_protocol.py",
+                 "eval_metrics.py", "eval_policy.py", "eval_pool.py", "losses.py", "runlog.py"):
         text = (src / name).read_text()
         for mod in TRAINER_MODULES:
             short = mod.rsplit(".", 1)[1]
             assert f"from {mod} import" not in text and f"import {mod}" not in text, (name, mod)
             assert f"from stablemimic_jax import {short}" not in text, (name, mod)
+
+
+def test_a_config_written_before_the_split_still_loads():
+    """The first H100 run's config.json (written by the pre-split `train.py`) reads back through
+    `config.py`, validates, and describes networks of the paper's sizes."""
+    import json
+
+    from stablemimic_jax import config as C
+    from stablemimic_jax import networks as N
+    from stablemimic_jax import obs
+
+    d = json.loads((REPO / "docs" / "gpu_h100" / "moe_4096_config.json").read_text())
+    cfg = C.config_from_dict(d.get("config", d))
+    C.validate_config(cfg)
+    assert (cfg.preset, cfg.actor, cfg.ppo.num_envs) == ("moe", "moe", 4096)
+    assert cfg.segment_getups is False  # a key it predates keeps the old behaviour (whole clips)
+    layout = obs.make_layout(history=cfg.env.history)
+    assert (layout.actor_size, layout.gate_size, layout.critic_size) == (884, 372, 1428)
+    import jax
+
+    params = jax.eval_shape(N.make_networks(cfg.actor, layout=layout).init, jax.random.PRNGKey(0))
+    assert (N.param_count(params["actor"]), N.param_count(params["critic"])) == (1_298_301, 896_001)

@@ -19,9 +19,10 @@ import pytest
 
 from conftest import lafan_available, lafan_dir, lafan_missing_reason
 from stablemimic_jax import g1
-from stablemimic_jax.motion import (
-    MOTION_ARRAYS, SUBSETS, MotionFormatError, MotionLibrary, convert, load_csv, load_motions,
-    load_npz, model_body_names, save_library_npz, save_npz,
+from stablemimic_jax.motion import SUBSETS, MotionLibrary, load_motions
+from stablemimic_jax.motion_convert import convert
+from stablemimic_jax.motion_io import (
+    MOTION_ARRAYS, MotionFormatError, load_csv, load_npz, model_body_names, save_library_npz, save_npz,
 )
 
 REPO = Path(__file__).resolve().parents[1]

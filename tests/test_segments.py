@@ -14,12 +14,14 @@ import numpy as np
 import pytest
 
 from stablemimic_jax import g1
+from stablemimic_jax import getup_segments as S
 from stablemimic_jax import motion as M
+from stablemimic_jax import motion_io as MIO
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 50.0
-HOLD = int(round(M.SEGMENT_STAND_HOLD_S * FPS))
-TAIL = int(round(M.SEGMENT_TAIL_S * FPS))
+HOLD = int(round(S.SEGMENT_STAND_HOLD_S * FPS))
+TAIL = int(round(S.SEGMENT_TAIL_S * FPS))
 
 
 @functools.cache
@@ -30,16 +32,16 @@ def _convert(path: Path) -> dict:
 @pytest.fixture(scope="module")
 def real(lafan):
     """{clip: (motion, segments)} for the six LAFAN1 get-up clips."""
-    return {n: (m, M.find_getup_segments(m))
+    return {n: (m, S.find_getup_segments(m))
             for n in M.SUBSETS["getup"] for m in [_convert(lafan / f"{n}.csv")]}
 
 
 def _signals(m):
-    return M._segment_signals(M._validated(m))
+    return S._segment_signals(S._validated(m))
 
 
 def _is_standing(sig, k):
-    return sig["height"][k] >= M.SEGMENT_STAND_HEIGHT and sig["up_z"][k] >= M.SEGMENT_STAND_UPRIGHT
+    return sig["height"][k] >= S.SEGMENT_STAND_HEIGHT and sig["up_z"][k] >= S.SEGMENT_STAND_UPRIGHT
 
 
 # ----------------------------------------------------------------------------- real clips
@@ -54,29 +56,29 @@ def test_real_segments_start_down_end_standing_inside_clip(real):
             assert s.fps == FPS and s.source_frames == num
             assert prev_end < s.start <= s.stand <= s.end < num, s  # in bounds, ordered, disjoint
             prev_end = s.end
-            assert h[s.start] < M.SEGMENT_DOWN_HEIGHT, s  # starts down (landed)
+            assert h[s.start] < S.SEGMENT_DOWN_HEIGHT, s  # starts down (landed)
             assert s.start_height == pytest.approx(h[s.start])
             # ends in a stable stand: standing from `stand` to the end, held and slow
             stand = np.arange(s.stand, s.end + 1)
             assert all(_is_standing(sig, k) for k in stand), s
             assert s.end - s.stand + 1 == TAIL or s.end == num - 1 or not _is_standing(sig, s.end + 1), s
             assert all(_is_standing(sig, k) for k in range(s.stand, s.stand + HOLD)), s
-            assert sig["speed"][s.stand:s.stand + HOLD].mean() <= M.SEGMENT_STAND_MAX_SPEED, s
-            assert M.SEGMENT_MIN_S <= s.duration_s <= M.SEGMENT_MAX_S, s
+            assert sig["speed"][s.stand:s.stand + HOLD].mean() <= S.SEGMENT_STAND_MAX_SPEED, s
+            assert S.SEGMENT_MIN_S <= s.duration_s <= S.SEGMENT_MAX_S, s
             # never a new fall inside: no down frame after the first standing frame
             inside = np.arange(s.start, s.end + 1)
-            st = inside[(h[inside] >= M.SEGMENT_STAND_HEIGHT) & (sig["up_z"][inside] >= M.SEGMENT_STAND_UPRIGHT)]
-            assert not np.any(h[st[0]:s.end + 1] < M.SEGMENT_DOWN_HEIGHT), s
+            st = inside[(h[inside] >= S.SEGMENT_STAND_HEIGHT) & (sig["up_z"][inside] >= S.SEGMENT_STAND_UPRIGHT)]
+            assert not np.any(h[st[0]:s.end + 1] < S.SEGMENT_DOWN_HEIGHT), s
             # the kind follows the start pose
             f = sig["forward_z"][s.start]
-            lying = h[s.start] < M.SEGMENT_LYING_HEIGHT
-            want = "prone" if lying and f <= -M.SEGMENT_FACING else "supine" if lying and f >= M.SEGMENT_FACING else "other"
+            lying = h[s.start] < S.SEGMENT_LYING_HEIGHT
+            want = "prone" if lying and f <= -S.SEGMENT_FACING else "supine" if lying and f >= S.SEGMENT_FACING else "other"
             assert s.kind == want, s
 
 
 def test_real_segment_table_counts_and_sums(real):
     segs = [s for _, ss in real.values() for s in ss]
-    rows = M.segment_table(segs)
+    rows = S.segment_table(segs)
     assert [r["clip"] for r in rows] == [*M.SUBSETS["getup"], "all"]
     for r in rows:
         assert r["prone"] + r["supine"] + r["other"] == r["count"] == len(r["durations"])
@@ -86,7 +88,7 @@ def test_real_segment_table_counts_and_sums(real):
         assert 0.0 < r["coverage"] < 1.0
     total = rows[-1]
     assert total["count"] == sum(r["count"] for r in rows[:-1]) == len(segs)
-    for k in M.SEGMENT_KINDS:
+    for k in S.SEGMENT_KINDS:
         assert total[k] == sum(r[k] for r in rows[:-1]) > 0, k
     for r, (name, (m, ss)) in zip(rows, real.items()):
         assert r["count"] == len(ss)
@@ -103,16 +105,16 @@ def test_committed_segment_table_matches_the_code(real):
     got = re.search(r"<!-- segment-table:begin -->\n(.*?)<!-- segment-table:end -->", doc, re.S)
     assert got, "docs/getup_segments.md lacks the segment-table markers"
     segs = [s for _, ss in real.values() for s in ss]
-    assert got.group(1) == M.segment_table_markdown(segs)
+    assert got.group(1) == S.segment_table_markdown(segs)
 
 
 def test_segment_motions_are_slices_named_by_segment(real):
     m, segs = real["fallAndGetUp1_subject1"]
-    motions, meta = M.segment_getups([m])
+    motions, meta = S.segment_getups([m])
     assert meta == segs and len(motions) == len(segs)
     for seg, sm in zip(segs, motions):
         assert sm["clip_name"] == seg.name
-        for k in M.MOTION_ARRAYS:
+        for k in MIO.MOTION_ARRAYS:
             np.testing.assert_array_equal(sm[k], m[k][seg.start:seg.end + 1])
 
 
@@ -121,10 +123,10 @@ def test_segment_motions_are_slices_named_by_segment(real):
 def test_embedded_getups_are_one_segment_each(name, kind):
     m = _convert(REPO / "motions" / f"{name}.csv")
     num = len(m["joint_pos"])
-    (seg,) = M.find_getup_segments(m)
+    (seg,) = S.find_getup_segments(m)
     assert seg.kind == kind and seg.start == 0
     assert num - 1 - seg.end <= round(0.2 * FPS), (seg, num)  # the whole clip but its last 0.2 s at most
-    motions, meta = M.segment_getups([m])
+    motions, meta = S.segment_getups([m])
     assert meta == [seg] and len(motions[0]["joint_pos"]) == seg.num_frames
 
 
@@ -140,7 +142,7 @@ def _toy(keys, *, speed=None, name="toy"):
     v = np.zeros(num) if speed is None else np.asarray(speed, np.float64)
     pos = np.stack([np.cumsum(v) / FPS, np.zeros(num), h], -1)
     quat = np.stack([np.cos(pitch / 2), np.zeros(num), np.sin(pitch / 2), np.zeros(num)], -1)
-    nb = len(M.model_body_names())
+    nb = len(MIO.model_body_names())
     tile = lambda a: np.repeat(a[:, None], nb, axis=1).astype(np.float32)
     return {
         "fps": np.array([FPS]), "joint_pos": np.zeros((num, 29), np.float32),
@@ -160,7 +162,7 @@ def _first_standing(rise_start, rise_len):
     frac = k / rise_len
     h = LIE_H + (STAND_H - LIE_H) * frac
     up = np.cos(np.pi / 2 * (1 - frac))
-    return rise_start + int(np.flatnonzero((h >= M.SEGMENT_STAND_HEIGHT) & (up >= M.SEGMENT_STAND_UPRIGHT))[0])
+    return rise_start + int(np.flatnonzero((h >= S.SEGMENT_STAND_HEIGHT) & (up >= S.SEGMENT_STAND_UPRIGHT))[0])
 
 
 def test_toy_down_up_down_up_gives_two_segments():
@@ -168,7 +170,7 @@ def test_toy_down_up_down_up_gives_two_segments():
     m = _toy([(0, STAND_H, UP), (100, STAND_H, UP), (105, LIE_H, DOWN_FACE), (200, LIE_H, DOWN_FACE),
               (250, STAND_H, UP), (400, STAND_H, UP), (405, LIE_H, UP_FACE), (500, LIE_H, UP_FACE),
               (550, STAND_H, UP), (699, STAND_H, UP)])
-    a, b = M.find_getup_segments(m)
+    a, b = S.find_getup_segments(m)
     s0, s1 = _first_standing(200, 50), _first_standing(500, 50)
     assert (a.start, a.stand, a.end, a.kind) == (105, s0, s0 + TAIL - 1, "prone")
     assert (b.start, b.stand, b.end, b.kind) == (405, s1, s1 + TAIL - 1, "supine")
@@ -180,15 +182,15 @@ def test_toy_start_is_the_landing_and_kind_other_when_sitting():
     # a slow slide down to the floor (sitting: trunk upright), then up again
     m = _toy([(0, STAND_H, UP), (50, STAND_H, UP), (150, 0.15, UP), (250, 0.15, UP),
               (300, STAND_H, UP), (400, STAND_H, UP)])
-    (s,) = M.find_getup_segments(m)
+    (s,) = S.find_getup_segments(m)
     h = 0.15 + (STAND_H - 0.15) * (1 - (np.arange(50, 151) - 50) / 100)
-    land = 50 + int(np.flatnonzero(h <= 0.15 + M.SEGMENT_LAND_TOL)[0])
+    land = 50 + int(np.flatnonzero(h <= 0.15 + S.SEGMENT_LAND_TOL)[0])
     assert s.start == land and s.kind == "other"
 
 
 def test_toy_clip_starting_on_the_floor_and_ending_standing():
     m = _toy([(0, LIE_H, UP_FACE), (60, LIE_H, UP_FACE), (110, STAND_H, UP), (160, STAND_H, UP)])
-    (s,) = M.find_getup_segments(m)
+    (s,) = S.find_getup_segments(m)
     stand = _first_standing(60, 50)
     assert (s.start, s.stand, s.kind) == (0, stand, "supine")
     assert s.end == min(stand + TAIL, 161) - 1
@@ -202,10 +204,10 @@ def test_toy_get_up_into_a_sprint_is_no_stable_stand():
             (380, STAND_H, UP), (480, STAND_H, UP)]
     speed = np.zeros(481)
     speed[165:262] = 3.0
-    (s,) = M.find_getup_segments(_toy(keys, speed=speed))
+    (s,) = S.find_getup_segments(_toy(keys, speed=speed))
     assert s.start == 265 and s.stand == _first_standing(330, 50) and s.kind == "supine"
     # the same profile without the sprint has both
-    assert [x.start for x in M.find_getup_segments(_toy(keys))] == [55, 265]
+    assert [x.start for x in S.find_getup_segments(_toy(keys))] == [55, 265]
 
 
 def test_toy_short_stand_between_falls_is_not_a_segment_end():
@@ -213,7 +215,7 @@ def test_toy_short_stand_between_falls_is_not_a_segment_end():
     keys = [(0, STAND_H, UP), (50, STAND_H, UP), (55, LIE_H, DOWN_FACE), (120, LIE_H, DOWN_FACE),
             (170, STAND_H, UP), (185, STAND_H, UP), (190, LIE_H, DOWN_FACE), (260, LIE_H, DOWN_FACE),
             (310, STAND_H, UP), (420, STAND_H, UP)]
-    (s,) = M.find_getup_segments(_toy(keys))
+    (s,) = S.find_getup_segments(_toy(keys))
     assert s.start == 190 and s.stand == _first_standing(260, 50)
 
 
@@ -221,48 +223,48 @@ def test_toy_duration_limits_drop_segments():
     too_long = _toy([(0, STAND_H, UP), (50, STAND_H, UP), (55, LIE_H, DOWN_FACE),
                      (55 + int(20 * FPS), LIE_H, DOWN_FACE), (105 + int(20 * FPS), STAND_H, UP),
                      (200 + int(20 * FPS), STAND_H, UP)])
-    assert M.find_getup_segments(too_long) == []
+    assert S.find_getup_segments(too_long) == []
     # a brief dip below the down height and straight back up: 1.06 s with the tail < SEGMENT_MIN_S
     dip = _toy([(0, STAND_H, UP), (50, STAND_H, UP), (55, 0.40, UP), (60, STAND_H, UP), (200, STAND_H, UP)])
-    assert M.find_getup_segments(dip) == []
+    assert S.find_getup_segments(dip) == []
     # the same dip held 0.5 s on the floor is kept (start at the lowest point, 55)
     held = _toy([(0, STAND_H, UP), (50, STAND_H, UP), (55, 0.40, UP), (80, 0.40, UP), (85, STAND_H, UP),
                  (200, STAND_H, UP)])
-    (s,) = M.find_getup_segments(held)
-    assert s.start == 55 and s.duration_s >= M.SEGMENT_MIN_S
+    (s,) = S.find_getup_segments(held)
+    assert s.start == 55 and s.duration_s >= S.SEGMENT_MIN_S
 
 
 def test_no_segment_and_bad_input_raise_clear_errors():
     standing = _toy([(0, STAND_H, UP), (200, STAND_H, UP)], name="just_standing")
-    assert M.find_getup_segments(standing) == []
+    assert S.find_getup_segments(standing) == []
     with pytest.raises(M.MotionFormatError, match="just_standing.*no fall-to-stand segment"):
-        M.segment_getups([standing])
+        S.segment_getups([standing])
     with pytest.raises(M.MotionFormatError, match="no motions"):
-        M.segment_getups([])
+        S.segment_getups([])
     bad = {k: v for k, v in standing.items() if k != "body_pos_w"}
     with pytest.raises(M.MotionFormatError, match="body_pos_w"):
-        M.find_getup_segments(bad)
+        S.find_getup_segments(bad)
     short = dict(standing, body_quat_w=standing["body_quat_w"][:10])
     with pytest.raises(M.MotionFormatError, match="body_quat_w"):
-        M.find_getup_segments(short)
-    seg = M.GetupSegment(source="just_standing", index=0, start=150, end=250, stand=200, kind="other",
+        S.find_getup_segments(short)
+    seg = S.GetupSegment(source="just_standing", index=0, start=150, end=250, stand=200, kind="other",
                          start_height=0.1, fps=FPS, source_frames=201)
     with pytest.raises(M.MotionFormatError, match="150..250 are outside clip 'just_standing' of 201"):
-        M.cut_segment(standing, seg)
+        S.cut_segment(standing, seg)
     with pytest.raises(ValueError, match="no segments"):
-        M.segment_table([])
+        S.segment_table([])
 
 
 # ----------------------------------------------------------------------------- library / env / trainer
 def test_library_of_segments_ends_each_clip_at_the_segment_end(real, tmp_path):
     m, segs = real["fallAndGetUp1_subject1"]
-    motions, _ = M.segment_getups([m])
+    motions, _ = S.segment_getups([m])
     lib = M.MotionLibrary.from_motions(motions, body_names=g1.KEY_BODIES)
     lengths = np.array([s.num_frames for s in segs])
     np.testing.assert_array_equal(np.asarray(lib.lengths), lengths)
     np.testing.assert_array_equal(np.asarray(lib.offsets), np.concatenate([[0], np.cumsum(lengths)[:-1]]))
     assert lib.clip_names == tuple(s.name for s in segs)
-    root = M.model_body_names().index(g1.ROOT_BODY)
+    root = MIO.model_body_names().index(g1.ROOT_BODY)
     clips = np.arange(len(segs))
     last = lib.frame(clips, lib.lengths - 1)  # the terminal target of each clip
     first = lib.frame(clips, 0)
@@ -273,7 +275,7 @@ def test_library_of_segments_ends_each_clip_at_the_segment_end(real, tmp_path):
     np.testing.assert_array_equal(np.asarray(last.joint_pos), m["joint_pos"][[s.end for s in segs]])
     # the multi-clip npz keeps the segmentation
     path = tmp_path / "getup_segments.npz"
-    M.save_library_npz(path, motions)
+    MIO.save_library_npz(path, motions)
     loaded = M.load_motions(path)
     assert [x["clip_name"] for x in loaded] == [s.name for s in segs]
     assert [len(x["joint_pos"]) for x in loaded] == lengths.tolist()
@@ -285,7 +287,7 @@ def test_env_samples_recovery_frames_inside_segments_and_targets_their_end(real)
     from stablemimic_jax.env import G1Env
 
     m, segs = real["fallAndGetUp1_subject1"]
-    motions, _ = M.segment_getups([m])
+    motions, _ = S.segment_getups([m])
     get = M.MotionLibrary.from_motions(motions, body_names=g1.KEY_BODIES)
     cmd = M.MotionLibrary.from_motions([_convert(REPO / "motions" / "dance_default.csv")], body_names=g1.KEY_BODIES)
     env = G1Env(cmd, get)
@@ -295,7 +297,7 @@ def test_env_samples_recovery_frames_inside_segments_and_targets_their_end(real)
     assert np.all(start >= off[clip]) and np.all(start + length <= off[clip] + lens[clip])
     assert set(clip.tolist()) == set(range(len(segs)))
     np.testing.assert_array_equal(np.asarray(env.get_clip_of_frame)[start], clip)
-    root = M.model_body_names().index(g1.ROOT_BODY)
+    root = MIO.model_body_names().index(g1.ROOT_BODY)
     for c in (0, len(segs) // 2, len(segs) - 1):
         ref = env._get_ref(c, get.lengths[c] - 1)
         np.testing.assert_array_equal(np.asarray(ref["pos"][0]), m["body_pos_w"][segs[c].end, root])
@@ -310,7 +312,7 @@ def test_trainer_load_libraries_segments_getups_by_default(lafan):
     cfg = T.make_config("moe", "smoke", motions=(dance,), getup_motions=(clip,))
     assert cfg.segment_getups is True
     _, get = load_libraries(cfg)
-    segs = M.find_getup_segments(_convert(Path(clip)))
+    segs = S.find_getup_segments(_convert(Path(clip)))
     assert get.clip_names == tuple(s.name for s in segs)
     np.testing.assert_array_equal(np.asarray(get.lengths), [s.num_frames for s in segs])
     _, whole = load_libraries(T.make_config("moe", "smoke", ["segment_getups=false"],

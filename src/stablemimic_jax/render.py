@@ -321,7 +321,7 @@ def qpos_from_csv(frames: np.ndarray) -> np.ndarray:
 
 def qpos_from_reference(ref, frames: np.ndarray) -> np.ndarray:
     """(len(frames), nq) qpos of an ``evaluation.Reference`` at the given frames."""
-    from stablemimic_jax.evaluation import ROOT
+    from stablemimic_jax.eval_protocol import ROOT
 
     q = ref.key_quat[frames, ROOT].astype(np.float64)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
@@ -405,7 +405,7 @@ def parse_push(spec: str | None) -> tuple[tuple[float, float], float, str] | Non
     (``evaluation.DIRECTIONS``: +x forward, +y left)."""
     if spec is None or str(spec).lower() in ("", "none"):
         return None
-    from stablemimic_jax.evaluation import DIRECTIONS
+    from stablemimic_jax.eval_protocol import DIRECTIONS
 
     d, sep, n = str(spec).partition(":")
     if not sep or d not in DIRECTIONS:
@@ -615,7 +615,7 @@ def kernel_terms(ro: Rollout, kernel=None, robot: RobotSpec = ROBOT) -> dict[str
 
     from stablemimic_jax import env as E
     from stablemimic_jax.config import EnvConfig
-    from stablemimic_jax.evaluation import Reference
+    from stablemimic_jax.eval_protocol import Reference
 
     if ro.motion is None:
         raise ValueError("kernel_terms needs the command motion dict (Rollout.motion)")
@@ -670,7 +670,7 @@ def plot_rollout(ro: Rollout, kernel: Mapping[str, np.ndarray] | None = None,
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stablemimic_jax.evaluation import FALL_HEIGHT
+    from stablemimic_jax.eval_protocol import FALL_HEIGHT
 
     has_gate = bool(np.any(np.isfinite(ro.gate)))
     n = 1 + has_gate + (kernel is not None)

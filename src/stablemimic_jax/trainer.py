@@ -167,7 +167,9 @@ class _Compiled:
 # ====================================================================== motions / trainer
 def load_libraries(cfg: TrainConfig):
     """Command and get-up MotionLibrary (key bodies only). Raises MotionFormatError on bad files."""
-    from stablemimic_jax.motion import MOTION_ARRAYS, MotionLibrary, load_motions, segment_getups
+    from stablemimic_jax.getup_segments import segment_getups
+    from stablemimic_jax.motion import MotionLibrary, load_motions
+    from stablemimic_jax.motion_io import MOTION_ARRAYS
 
     def lib(paths, segment=False):
         motions = load_motions(list(paths))

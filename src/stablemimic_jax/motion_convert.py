@@ -1,0 +1,133 @@
+"""LAFAN1 G1 CSV -> motion dict: resampling to 50 Hz, MuJoCo forward kinematics, velocities.
+
+:func:`convert` resamples a (T, 36) CSV-layout array (``motion_io.load_csv``) to 50 Hz (linear for
+positions and joints, slerp for the root rotation), runs MuJoCo forward kinematics for every body
+and differentiates; the result is a motion dict (keys: ``motion_io``)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from stablemimic_jax import g1
+from stablemimic_jax.motion_io import CSV_FPS, MOTION_FPS, Motion, _check_frames, _model_info
+
+
+# ----------------------------------------------------------------------------- quaternions (numpy, w x y z)
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def _quat_conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle) of unit quaternions, shortest rotation."""
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    small = s < 1e-12
+    scale = np.where(small, 2.0 / q[..., :1], 2.0 * np.arctan2(s, q[..., :1]) / np.where(small, 1.0, s))
+    return v * scale
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Spherical interpolation between unit quaternions (N, 4) with weights a (N,)."""
+    dot = np.sum(q0 * q1, axis=-1)
+    q1 = np.where(dot[:, None] < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin = np.sin(theta)
+    near = sin < 1e-8
+    safe = np.where(near, 1.0, sin)
+    w0 = np.where(near, 1.0 - a, np.sin((1.0 - a) * theta) / safe)
+    w1 = np.where(near, a, np.sin(a * theta) / safe)
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _angular_velocity(quat: np.ndarray, dt: float) -> np.ndarray:
+    """World-frame angular velocity of (T, B, 4) body quaternions, same stencil as np.gradient.
+
+    Interior frames use log(q[k+1] q[k-1]^*) / 2dt, the ends one-sided differences.
+    """
+    prev = np.concatenate([quat[:1], quat[:-2], quat[-2:-1]])
+    nxt = np.concatenate([quat[1:2], quat[2:], quat[-1:]])
+    span = np.full((len(quat), 1, 1), 2.0 * dt)
+    span[0] = span[-1] = dt
+    return _quat_log(_quat_mul(nxt, _quat_conj(prev))) / span
+
+
+# ----------------------------------------------------------------------------- conversion
+
+def num_output_frames(num_input: int, fps_in: float = CSV_FPS, fps_out: float = MOTION_FPS) -> int:
+    """Frames at ``fps_out`` for times k/fps_out up to the last input time (num_input-1)/fps_in."""
+    return int(np.floor((num_input - 1) * fps_out / fps_in + 1e-9)) + 1
+
+
+def convert(csv_array: np.ndarray, fps_in: float = CSV_FPS, fps_out: float = MOTION_FPS,
+            name: str = "motion") -> Motion:
+    """Resample a (T, 36) CSV-layout array to ``fps_out`` and compute FK and velocities.
+
+    Output times are t = k / fps_out for every k with t <= (T-1) / fps_in. Root position and joints
+    are linearly interpolated, the root rotation slerped (CSV quaternions are x, y, z, w). Body
+    poses come from ``mujoco.mj_kinematics`` on the G1 scene, for all bodies but the world.
+    Returns a motion dict (see the module docstring).
+    """
+    arr = np.asarray(csv_array, dtype=np.float64)
+    _check_frames(arr, name)
+    if not (fps_in > 0 and fps_out > 0):
+        raise ValueError(f"{name}: fps must be positive, got fps_in={fps_in}, fps_out={fps_out}")
+    num_in = arr.shape[0]
+    n = num_output_frames(num_in, fps_in, fps_out)
+    # Fractional input index of each output frame (exact at shared timestamps).
+    s = np.minimum(np.arange(n) * fps_in / fps_out, num_in - 1)
+    i0 = np.minimum(np.floor(s).astype(np.int64), num_in - 2)
+    a = s - i0
+
+    lin = arr[i0] * (1.0 - a)[:, None] + arr[i0 + 1] * a[:, None]
+    quat_in = arr[:, [6, 3, 4, 5]]  # x y z w -> w x y z
+    quat_in /= np.linalg.norm(quat_in, axis=1, keepdims=True)
+    root_quat = _slerp(quat_in[i0], quat_in[i0 + 1], a)
+    root_pos = lin[:, 0:3]
+    joint_pos = lin[:, 7:]
+
+    info = _model_info()
+    model = info.model
+    data = mujoco.MjData(model)
+    qpos = np.tile(model.qpos0, (n, 1))
+    qpos[:, info.root_qposadr:info.root_qposadr + 3] = root_pos
+    qpos[:, info.root_qposadr + 3:info.root_qposadr + 7] = root_quat
+    qpos[:, info.joint_qposadr] = joint_pos
+    nb = model.nbody - 1
+    body_pos = np.empty((n, nb, 3))
+    body_quat = np.empty((n, nb, 4))
+    for k in range(n):
+        data.qpos[:] = qpos[k]
+        mujoco.mj_kinematics(model, data)
+        body_pos[k] = data.xpos[1:]
+        body_quat[k] = data.xquat[1:]
+
+    dt = 1.0 / fps_out
+    f32 = np.float32
+    return {
+        "fps": np.array([fps_out], dtype=np.float64),
+        "joint_pos": joint_pos.astype(f32),
+        "joint_vel": np.gradient(joint_pos, dt, axis=0).astype(f32),
+        "body_pos_w": body_pos.astype(f32),
+        "body_quat_w": body_quat.astype(f32),
+        "body_lin_vel_w": np.gradient(body_pos, dt, axis=0).astype(f32),
+        "body_ang_vel_w": _angular_velocity(body_quat, dt).astype(f32),
+        "joint_names": np.array(g1.JOINT_NAMES),
+        "body_names": np.array(info.body_names),
+        "clip_name": name,
+    }
