@@ -13,6 +13,7 @@ ratio is the environment overhead on top of the physics. Prints one table; `--ou
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import sys
 import time
@@ -62,7 +63,7 @@ def bench(env, num_envs: int, steps: int, fresh_reset: bool) -> dict:
                     if use_pool else None)
 
             def body(s, k):
-                return vstep(s, 0.3 * jax.random.normal(k, (num_envs, 29)), sampler, pool), None
+                return vstep(s, 0.3 * jax.random.normal(k, (num_envs, env.layout.num_actions)), sampler, pool), None
             return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
         return run
 
@@ -90,7 +91,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
     p.add_argument("--steps", type=int, default=50, help="policy steps per timed scan")
-    p.add_argument("--impl", default="jax", choices=["jax", "warp"], help="MJX backend")
+    p.add_argument("--impl", default=None, choices=["jax", "warp"],
+                   help="MJX backend (default: the config's env.physics_impl, i.e. jax)")
     p.add_argument("--fresh-reset", action="store_true",
                    help="also time the env with a fresh reset computed inside every step")
     p.add_argument("--out", default=None, help="also write the table (Markdown) here")
@@ -98,10 +100,12 @@ def main(argv=None) -> int:
     p.add_argument("--getup-motions", nargs="+", default=list(DEFAULT_GETUP_MOTIONS), help="get-up clips")
     args = p.parse_args(argv)
     cfg = make_config("moe", motions=tuple(args.motions), getup_motions=tuple(args.getup_motions))
-    env = G1Env(*load_libraries(cfg), cfg.env, impl=args.impl)
+    if args.impl is not None:
+        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, physics_impl=args.impl))
+    env = G1Env(*load_libraries(cfg), cfg.env)
     dev = jax.devices()[0]
     head = (f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, mujoco {mujoco.__version__}, "
-            f"MJX impl={args.impl}, python {platform.python_version()}, {args.steps} policy steps "
+            f"MJX impl={env.impl}, python {platform.python_version()}, {args.steps} policy steps "
             f"(x{env.n_substeps} substeps) per scan, solver iterations {env.mj_model.opt.iterations}/"
             f"{env.mj_model.opt.ls_iterations}")
     rows = ["| envs | raw physics policy-steps/s | env policy-steps/s (reset pool) | env / physics "

@@ -6,7 +6,9 @@
 A run dir / checkpoint is read with ``stablemimic_jax.checkpoint.load_checkpoint_params(path)`` ->
 ``(kind, params, normalizer_params[, gate_tau])``; the deployed clips come from its saved config
 (``ppo.obs_clip``, ``env.action_clip``; 10 and 5 for configs without them) and go into the graph
-(``Clip`` nodes) and ``policy.json``. Non-finite parameters or normalizer statistics are refused.
+(``Clip`` nodes) and ``policy.json``, and so does its observation history (``env.history``, default
+4: input ``obs`` ``(batch, history x 221)``, ``observation.history`` in ``policy.json``;
+``--history`` for ``--random``). Non-finite parameters or normalizer statistics are refused.
 Errors print one line ``error: <message>``, write nothing and exit 2.
 """
 
@@ -24,19 +26,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("checkpoint", nargs="?", type=Path, help="training run dir or checkpoint")
     parser.add_argument("--random", choices=("moe", "mlp"), help="export a randomly initialized actor")
     parser.add_argument("--seed", type=int, default=0, help="init seed for --random")
+    parser.add_argument("--history", type=int, default=None,
+                        help="observation history (frames) of --random (default 4; a checkpoint's is its config's)")
     parser.add_argument("--gate-tau", type=float, default=None,
                         help="gate temperature (default: from the checkpoint, else 1.0)")
     parser.add_argument("--out", type=Path, default=Path("policy.onnx"), help="output .onnx (default policy.onnx)")
     args = parser.parse_args(argv)
     if (args.checkpoint is None) == (args.random is None):
         parser.error("give either RUN_DIR_OR_CHECKPOINT or --random moe|mlp")
+    if args.history is not None and args.random is None:
+        parser.error("--history is for --random (a checkpoint's history is its config's env.history)")
 
     from stablemimic_jax import export
+    from stablemimic_jax.obs import make_layout
 
     try:
         if args.random:
             kind, tau = args.random, args.gate_tau or 1.0
-            params, norm = export.random_policy(kind, args.seed, tau)
+            layout = make_layout(history=4 if args.history is None else args.history)
+            params, norm = export.random_policy(kind, args.seed, tau, layout=layout)
             clips = (export.OBS_CLIP, export.ACTION_CLIP)
         else:
             if not args.checkpoint.exists():
@@ -46,13 +54,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             kind, params, norm = out[:3]
             tau = args.gate_tau or (float(out[3]) if len(out) > 3 else 1.0)
             clips = export.checkpoint_clips(args.checkpoint)
+            layout = export.checkpoint_layout(args.checkpoint)
         onnx_path, meta = export.export(params, norm, args.out, gate_tau=tau, kind=kind, obs_clip=clips[0],
-                                        action_clip=clips[1])
+                                        action_clip=clips[1], layout=layout)
     except (OSError, RuntimeError, ValueError, KeyError) as e:
         print("error: " + " ".join(str(e).split()), file=sys.stderr)
         return 2
-    print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.2f} MB, {kind} actor, obs clip +-{clips[0]:g}, "
-          f"action clip +-{clips[1]:g}) and {meta}")
+    print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.2f} MB, {kind} actor, obs {layout.actor_size} = "
+          f"{layout.history} x {layout.frame_size}, obs clip +-{clips[0]:g}, action clip +-{clips[1]:g}) and {meta}")
     return 0
 
 

@@ -14,7 +14,8 @@ import math
 import sys
 from pathlib import Path
 
-REGIMES = ("tracking", "recovery", "transition")
+from stablemimic_jax.rewards import REGIME_NAMES
+
 
 
 def read_metrics(run_dir: Path) -> dict[str, list[float]]:
@@ -84,7 +85,7 @@ def plot(m: dict[str, list[float]], out: Path, title: str) -> None:
     a.legend(fontsize=7)
     a = ax[1, 1]
     keys = [k for k in ("gate/motion_weight_target_motion", "gate/motion_weight_target_recovery") if k in m]
-    keys = keys or [f"gate/motion_weight_{r}" for r in REGIMES if f"gate/motion_weight_{r}" in m]
+    keys = keys or [f"gate/motion_weight_{r}" for r in REGIME_NAMES if f"gate/motion_weight_{r}" in m]
     for k in keys:
         a.plot(it, m[k], ".-", label=k.split("/", 1)[1])
     a.set(title="gate weight of the motion expert", xlabel="iteration", ylim=(-0.02, 1.02))

@@ -69,9 +69,11 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
         shutil.copytree(art, tmp / "artifact")
         (tmp / "config.json").write_text(json.dumps(cfg, indent=2))
         kind, params, norm, tau = load_checkpoint_params(tmp)
-        obs_clip, action_clip = export.deploy_clips(config_from_dict(cfg))
+        train_cfg = config_from_dict(cfg)
+        obs_clip, action_clip = export.deploy_clips(train_cfg)
+        layout = export.deploy_layout(train_cfg)  # its env.history: the exported input is history x 221
         export.export(params, norm, tmp / "policy.onnx", gate_tau=float(tau), kind=kind, obs_clip=obs_clip,
-                      action_clip=action_clip)
+                      action_clip=action_clip, layout=layout)
         header, rows = ([], [])
         if (run / "metrics.csv").is_file():
             header, rows = _metrics_rows(run / "metrics.csv", iteration)
@@ -99,8 +101,8 @@ on {cfg['ppo']['num_envs']} envs, {device}.
 This is an early point of a 30,000-iteration run, published so that the whole pipeline can be
 evaluated, rendered and continued without training first. Its tables are in `eval/`.
 
-Files: `policy.onnx` + `policy.json` (the deployable actor, obs clip +-{obs_clip:g}, action clip
-+-{action_clip:g}), `artifact/` (the compact resume artifact: params, optimizer, normalizer, sampler,
+Files: `policy.onnx` + `policy.json` (the deployable actor: input {layout.history} history frames x
+{layout.frame_size} = {layout.actor_size}, obs clip +-{obs_clip:g}, action clip +-{action_clip:g}), `artifact/` (the compact resume artifact: params, optimizer, normalizer, sampler,
 iteration, rng, config; env states are re-reset on load), `config.json`, `metrics.csv` (the whole
 curve so far){', `train_log.txt`' if log else ''}.
 

@@ -152,10 +152,6 @@ def plan(cfg: Cfg.TrainConfig, trainer: TR.Trainer, start_iteration: int = 0) ->
     README's H100 figure by the batch size; the memory counts the arrays of the training state
     (env states, exact shapes), the per-rollout reset pool (one more env state per env) and the
     rollout buffers; XLA's working memory comes on top."""
-    from stablemimic_jax import env as E
-    from stablemimic_jax import g1
-    from stablemimic_jax import networks as N
-
     p = cfg.ppo
     samples = p.num_envs * p.rollout_steps
     s_it = H100_S_PER_ITERATION * samples / H100_REFERENCE_SAMPLES / cfg.devices
@@ -164,7 +160,8 @@ def plan(cfg: Cfg.TrainConfig, trainer: TR.Trainer, start_iteration: int = 0) ->
     env_b = _nbytes(state.env_state)
     learner_b = _nbytes(state) - env_b
     # per sample: actor + critic obs, action, mean, log-std, ~10 scalars, gate target, ~10 info values
-    traj_b = samples * 4 * (N.ACTOR_OBS + E.CRITIC_DIM + 2 * g1.NUM_JOINTS + 1 + 10 + 2 + 10)
+    lay = trainer.env.layout
+    traj_b = samples * 4 * (lay.actor_size + lay.critic_size + 2 * lay.num_actions + 1 + 10 + 2 + 10)
     gib = 2.0 ** 30
     total = 2 * env_b + traj_b + 2 * learner_b
     hours = left * s_it / 3600.0

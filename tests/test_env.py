@@ -276,3 +276,32 @@ def test_toy_23dof_robot_spec_builds_an_env_that_steps():
     mean, _, aux = nets.actor_apply(nets.init(jax.random.PRNGKey(0)), s.obs[None])
     assert mean.shape == (1, 23) and aux["gate_weights"].shape == (1, 2)
     assert nets.critic_apply(nets.init(jax.random.PRNGKey(0)), s.critic_obs[None]).shape == (1,)
+
+
+def test_self_contacts_count_the_same_in_mjx_and_c_mujoco():
+    """`physics.self_contact_count` (MJX, the env's self-collision term) and
+    `physics.mj_self_contact_count` (C MuJoCo) agree on a pose with crossed legs and an arm in the
+    torso, and count nothing on the default standing pose."""
+    import mujoco
+    from mujoco import mjx
+
+    from stablemimic_jax import physics as P
+
+    m = g1.SPEC.mj_model()
+    floor = m.geom("floor").id
+    mx = P.put_model(m, "jax")
+    fwd = jax.jit(mjx.forward)
+    joints = list(g1.SPEC.joint_names)
+    counts = []
+    for pose in ({}, {"left_hip_roll_joint": -0.5, "right_hip_roll_joint": 0.5, "left_shoulder_roll_joint": -1.2}):
+        d = mujoco.MjData(m)
+        d.qpos[2], d.qpos[3] = 1.0, 1.0
+        d.qpos[7:] = g1.SPEC.default_joint_pos
+        for name, q in pose.items():
+            d.qpos[7 + joints.index(name)] = q
+        mujoco.mj_forward(m, d)
+        n_mj = P.mj_self_contact_count(d, floor)
+        n_mjx = float(P.self_contact_count(fwd(mx, mjx.put_data(m, d)), floor))
+        assert n_mj == n_mjx, (pose, n_mj, n_mjx)
+        counts.append(n_mj)
+    assert counts[0] == 0 and counts[1] >= 2, counts

@@ -76,16 +76,16 @@ def _one_error_line(capfd) -> str:
     return lines[0]
 
 
-def _write_checkpoint(run: Path, kind: str, params, norm) -> Path:
+def _write_checkpoint(run: Path, kind: str, params, norm, history: int | None = None) -> Path:
     """A training run folder with one checkpoint in the trainer's format (orbax item of flat
     leaves + JSON sidecar with config and leaf paths), holding just the deployable leaves that
-    ``checkpoint.load_checkpoint_params`` reads."""
+    ``checkpoint.load_checkpoint_params`` reads; ``history``: its config's ``env.history``."""
     import jax
     import orbax.checkpoint as ocp
 
-    from stablemimic_jax import config as T
+    from stablemimic_jax import config as Cfg
 
-    cfg = T.make_config("moe" if kind == "moe" else "mlp", "smoke")
+    cfg = Cfg.make_config("moe" if kind == "moe" else "mlp", "smoke")
     leaves, paths = [], []
     for field, tree in (("params", params), ("normalizer", norm)):
         for kp, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
@@ -97,7 +97,10 @@ def _write_checkpoint(run: Path, kind: str, params, norm) -> Path:
     ckptr.save(ck.resolve(), {f"leaf_{i:05d}": x for i, x in enumerate(leaves)})
     ckptr.wait_until_finished()
     ckptr.close()
-    ck.with_suffix(".json").write_text(json.dumps({"iteration": 1, "env_steps": 0, "config": T.config_to_dict(cfg),
+    cfg_dict = Cfg.config_to_dict(cfg)
+    if history is not None:
+        cfg_dict["env"]["history"] = history
+    ck.with_suffix(".json").write_text(json.dumps({"iteration": 1, "env_steps": 0, "config": cfg_dict,
                                                    "leaf_paths": paths}))
     return run
 
@@ -389,7 +392,7 @@ def _huge_output(params, kind, scale=1e38, sign_by_expert=False):
 
 
 def test_checkpoint_with_huge_output_weights(tmp_path):
-    """From a run folder (train.load_checkpoint_params; clips from its config): a MoE whose experts
+    """From a run folder (checkpoint.load_checkpoint_params; clips from its config): a MoE whose experts
     overflow to opposite infinities blends to NaN, which no clip hides: diverged. An MLP with huge
     weights is clipped to +-action_clip: bounded, not diverged (and it falls)."""
     params, norm = export.random_policy("moe", 1)
@@ -435,7 +438,7 @@ def test_export_refuses_non_finite_params(tmp_path, capfd):
 
 
 def test_deploy_clips_from_config_with_fallbacks():
-    from stablemimic_jax import config as T
+    from stablemimic_jax import config as Cfg
 
     new = SimpleNamespace(ppo=SimpleNamespace(obs_clip=3.0), env=SimpleNamespace(action_clip=2.0))
     assert export.deploy_clips(new) == (3.0, 2.0)
@@ -443,8 +446,55 @@ def test_deploy_clips_from_config_with_fallbacks():
     assert export.deploy_clips(old) == (10.0, 5.0)
     from stablemimic_jax.config import EnvConfig
 
-    cfg = T.make_config("moe", "smoke")  # today's TrainConfig, with or without the clip fields
-    want = (getattr(T.PPOConfig(), "obs_clip", 10.0), getattr(EnvConfig(), "action_clip", 5.0))
+    cfg = Cfg.make_config("moe", "smoke")  # today's TrainConfig, with or without the clip fields
+    want = (getattr(Cfg.PPOConfig(), "obs_clip", 10.0), getattr(EnvConfig(), "action_clip", 5.0))
     assert export.deploy_clips(cfg) == want
     with pytest.raises(ValueError, match="obs_clip"):
         export.build_onnx(*export.random_policy("mlp", 0), obs_clip=float("nan"))
+
+
+def test_history_2_policy_exports_checks_and_evaluates(stand, tmp_path, capfd):
+    """A policy trained with ``env.history=2`` (obs 2 x 221 = 442): the export records history 2
+    (graph input and policy.json), passes ``inspect_onnx``, and the evaluator builds a 2-frame
+    history for it (ONNX file, policy folder and checkpoint alike); a policy.json whose history
+    disagrees with the graph is one ``error:`` line."""
+    import jax
+
+    from stablemimic_jax.obs import make_layout
+
+    lay = make_layout(history=2)
+    params = N.make_networks("moe", gate_tau=0.8, layout=lay).init(jax.random.PRNGKey(3))
+    norm = N.init_normalizer_params(layout=lay)
+    run = _write_checkpoint(tmp_path / "run", "moe", params, norm, history=2)
+    capfd.readouterr()
+    path = tmp_path / "h2" / "policy.onnx"
+    assert export_cli.main([str(run), "--out", str(path)]) == 0
+    assert "obs 442 = 2 x 221" in capfd.readouterr().out
+    md = json.loads(path.with_suffix(".json").read_text())
+    assert md["inputs"]["obs"] == ["batch", 442]
+    assert (md["observation"]["history"], md["observation"]["size"], md["observation"]["frame_size"]) == (2, 442, 221)
+    info = export.inspect_onnx(path)
+    assert info["kind"] == "moe" and info["layout"] == lay
+    onnx_pol, ckpt_pol = ev.load_policy(path.parent), ev.load_policy(run)
+    assert onnx_pol.layout == ckpt_pol.layout == lay
+    obs = np.random.default_rng(0).normal(size=(4, 442)).astype(np.float32)
+    np.testing.assert_allclose(onnx_pol(obs)[0], ckpt_pol(obs)[0], atol=1e-4, rtol=1e-6)
+    seen = []
+    runner = ev.Runner(lambda o: (seen.append(o.shape), onnx_pol(o))[1], [stand], layout=lay)
+    rec = runner.rollout(stand, 0, 5)
+    assert rec["divergence"] is None and rec["action"].shape == (5, N.ACTION) and seen == [(1, 442)] * 5
+    assert ev.Runner(onnx_pol, [stand]).layout.history == 2  # the policy's own layout by default
+    with pytest.raises(ValueError, match="the policy takes history 2"):
+        ev.Runner(onnx_pol, [stand], layout=make_layout())
+    # the default export is unchanged: history 4, 884
+    assert export.inspect_onnx(_exported(tmp_path))["layout"] == make_layout()
+    # a policy.json recording history 4 for the 442-wide graph
+    path.with_suffix(".json").write_text(json.dumps(export.policy_metadata("moe", 0.8, path.name)))
+    with pytest.raises(export.PolicyFileError, match=r"input \[batch, 442\] is 2 history frames x 221, but "
+                                                     r"policy.json records observation.history 4"):
+        export.inspect_onnx(path)
+    capfd.readouterr()
+    out = tmp_path / "out"
+    assert eval_cli.main(["--policy", str(path), "--out", str(out), "--protocol", "tracking", *FAST]) == 2
+    assert "observation.history 4" in _one_error_line(capfd)
+    assert not out.exists()

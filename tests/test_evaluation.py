@@ -54,7 +54,7 @@ def test_mpbpe_one_cm_offset_is_13_14_cm_with_b14(traj):
     k = np.arange(T)[:, None, None]
     rel = ev.pelvis_relative(pos, q)
     acc = rel + np.array([1e-3, 0.0, 0.0]) * 0.5 * k ** 2 * (np.arange(14) != ev.ROOT)[None, :, None]
-    yaw = ev._yaw(q)[:, None]
+    yaw = ev.heading_yaw(q)[:, None]
     c, s = np.cos(yaw), np.sin(yaw)
     world = np.stack([c * acc[..., 0] - s * acc[..., 1], s * acc[..., 0] + c * acc[..., 1], acc[..., 2]], -1)
     world += pos[:, ev.ROOT:ev.ROOT + 1]
@@ -158,6 +158,7 @@ def test_runner_observation_matches_env_functions(stand_ref):
     from mujoco import mjx
 
     from stablemimic_jax import env as E
+    from stablemimic_jax import physics as P
     from stablemimic_jax import motion
 
     m, ref = stand_ref
@@ -173,7 +174,7 @@ def test_runner_observation_matches_env_functions(stand_ref):
     frame, _ = runner.frame(ref, cmd, last)
 
     mx = mjx.put_model(runner.model)
-    dx = jax.jit(E.positions_and_velocities)(mx, mjx.put_data(runner.model, d))
+    dx = jax.jit(P.positions_and_velocities)(mx, mjx.put_data(runner.model, d))
     lib = motion.MotionLibrary.from_motions([m], body_names=g1.KEY_BODIES)
     kb = jnp.asarray(lib.key_body_ids)
     g = lib.offsets[0] + cmd
@@ -340,7 +341,8 @@ def test_evaluator_does_not_import_the_trainer():
     import subprocess
     import sys
 
-    code = "import sys, stablemimic_jax.evaluation; print('stablemimic_jax.train' in sys.modules)"
+    code = ("import sys, stablemimic_jax.evaluation; "
+            "print(any(m in sys.modules for m in ('stablemimic_jax.train', 'stablemimic_jax.trainer')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "False"
 

@@ -142,13 +142,18 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _strong(tree):
+STEP_BASE = 1 << 30  # env_steps is stored as two int32 words (hi, lo): hi * STEP_BASE + lo
+
+
+def strong_types(tree):
+    """Drop weak types so that restored checkpoints match the compiled signatures exactly."""
     return jax.tree.map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, tree)
 
 
-def _env_steps(ts) -> int:
+def env_steps_of(ts) -> int:
+    """The training state's env-step counter as a Python int."""
     hi, lo = (int(v) for v in np.asarray(jax.device_get(ts.env_steps)))
-    return hi * (1 << 30) + lo
+    return hi * STEP_BASE + lo
 
 
 def leaf_paths(tree) -> list[str]:
@@ -210,7 +215,7 @@ def save_checkpoint(run_dir: str | os.PathLike, ts, cfg, keep: int = 0) -> Path:
     ckptr.save(path, _nonempty(jax.tree.leaves(ts)), force=True)
     ckptr.wait_until_finished()
     ckptr.close()
-    meta = dict(iteration=it, env_steps=_env_steps(ts), time=time.time(), config=config_to_dict(cfg),
+    meta = dict(iteration=it, env_steps=env_steps_of(ts), time=time.time(), config=config_to_dict(cfg),
                 leaf_paths=leaf_paths(ts))
     atomic_write_text(sidecar, json.dumps(meta, indent=1))
     if keep > 0:
@@ -321,7 +326,7 @@ def _restore_one(ck: Path, target):
         ckptr.close()
     out = [restored.get(f"leaf_{i:05d}", None) for i in range(len(leaves))]
     out = [jnp.zeros(x.shape, x.dtype) if o is None else o for o, x in zip(out, leaves)]
-    return _strong(jax.tree.unflatten(treedef, out))
+    return strong_types(jax.tree.unflatten(treedef, out))
 
 
 def restore_latest(path: str | os.PathLike, target, warn: Callable[[str], None] = _warn):
@@ -484,7 +489,7 @@ def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = 
             part_meta.append(dict(file=name, bytes=size, sha256=_sha256(tmp / name)))
         manifest = dict(
             format=ARTIFACT_FORMAT, version=ARTIFACT_VERSION,
-            iteration=int(jax.device_get(ts.iteration)), env_steps=_env_steps(ts), time=time.time(),
+            iteration=int(jax.device_get(ts.iteration)), env_steps=env_steps_of(ts), time=time.time(),
             omitted=list(ARTIFACT_SKIP),
             env_reset=("env states are not stored: on load they are re-reset with trainer.init(seed=s).env_state, "
                        f"s = randint(fold_in(rng, {ARTIFACT_RESET_SALT:#x}), 0, 2**31 - 1)"),
@@ -597,7 +602,7 @@ def restore_artifact(path: str | os.PathLike, trainer):
     fresh = trainer.init(seed=artifact_reset_seed(stored.rng), warmup=False)  # statistics are restored
     ts = fresh.replace(**{f.name: getattr(stored, f.name) for f in dataclasses.fields(stored)
                           if f.name not in ARTIFACT_SKIP})
-    return _strong(ts)
+    return strong_types(ts)
 
 
 def _deployable_from_artifact(art: Path):

@@ -279,7 +279,7 @@ class TrainConfig:
     motions: tuple[str, ...] = DEFAULT_MOTIONS
     getup_motions: tuple[str, ...] = DEFAULT_GETUP_MOTIONS
     clip_frames: int = 0
-    segment_getups: bool = True       # get-up motions -> fall-to-stand segments (motion.segment_getups)
+    segment_getups: bool = True       # get-up motions -> fall-to-stand segments (getup_segments.segment_getups)
     devices: int = 1                  # local devices the envs are sharded over (data parallel)
     keep_checkpoints: int = 5         # newest complete checkpoints kept (0: all); ~360 MB each at 4096 envs
     max_nonfinite: int = 3            # skipped (non-finite) updates in a row that stop the run
@@ -335,6 +335,10 @@ def validate_config(cfg: TrainConfig) -> None:
     for name in ("num_envs", "rollout_steps", "epochs", "minibatches"):
         if getattr(p, name) < 1:
             errs.append(f"ppo.{name} must be >= 1, got {getattr(p, name)}")
+    if cfg.env.history < 1:
+        errs.append(f"env.history must be >= 1 observation frames, got {cfg.env.history}")
+    if cfg.env.physics_impl not in ("jax", "warp"):
+        errs.append(f"env.physics_impl must be 'jax' or 'warp' (MJX), got {cfg.env.physics_impl!r}")
     if cfg.devices < 1:
         errs.append(f"devices must be >= 1, got {cfg.devices}")
     elif p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % (p.minibatches * cfg.devices):

@@ -59,7 +59,6 @@ COMMAND_DIM = LAYOUT.group_size("command")  # ref joint pos J, ref joint vel J, 
 GETUP_DIM = LAYOUT.group_size("getup")      # same layout for the get-up reference; always zero for the actor
 PROPRIO_DIM = LAYOUT.group_size("proprio")  # ang vel 3, projected gravity 3, joint pos J, joint vel J, last action J
 FRAME_DIM = LAYOUT.frame_size               # 221 for the G1
-CRITIC_LAYOUT = LAYOUT.critic_layout        # history_with_getup, key_bodies, floor_contact, randomization, regime_and_timers
 CRITIC_DIM = LAYOUT.critic_size             # 1428 for the G1
 
 
@@ -112,14 +111,14 @@ class G1Env:
     """Pure-functional G1 environment. `reset(rng, sampler)` / `step(state, action, sampler)`."""
 
     def __init__(self, command: MotionLibrary, getup: MotionLibrary, config: EnvConfig = EnvConfig(),
-                 mj_model: mujoco.MjModel | None = None, impl: str | None = None, robot: RobotSpec = g1.SPEC):
-        """``impl``: the MJX implementation ("jax" / "warp"), default ``config.physics_impl``."""
+                 mj_model: mujoco.MjModel | None = None, robot: RobotSpec = g1.SPEC):
+        """The MJX implementation ("jax" / "warp") is ``config.physics_impl``."""
         self.cfg = config
         self.robot = robot
         self.layout = O.make_layout(robot, config.history)
         self.mj_model = mj_model or robot.mj_model()
         robot.check_model(self.mj_model)
-        self.impl = impl or getattr(config, "physics_impl", "jax")
+        self.impl = config.physics_impl
         self.mjx_model = P.put_model(self.mj_model, impl=self.impl)
         self.cmd = command
         self.get = getup
@@ -574,9 +573,6 @@ def lowest_geom_z(center_z, zaxis_z, radius, half_length):
     """Lowest world z of spheres and capsules from their centre height and the z component of
     their axis (numpy or jnp arrays: shared by the env and the plain-MuJoCo evaluator)."""
     return center_z - radius - half_length * abs(zaxis_z)
-
-
-positions_and_velocities = P.positions_and_velocities  # (re-exported: the env's post-substep kinematics)
 
 
 def robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, key_body_ids, root_body) -> dict:

@@ -78,7 +78,7 @@ def paper_label(method: str) -> str:
 
 
 # ====================================================================== metrics (pure numpy)
-def _yaw(q: np.ndarray) -> np.ndarray:
+def heading_yaw(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
@@ -87,7 +87,7 @@ def pelvis_relative(pos: np.ndarray, root_quat: np.ndarray, root: int = ROOT) ->
     """(T, B, 3) body positions relative to body ``root``, rotated into its yaw frame."""
     pos = np.asarray(pos, np.float64)
     d = pos - pos[:, root:root + 1]
-    yaw = _yaw(np.asarray(root_quat, np.float64))[:, None]
+    yaw = heading_yaw(np.asarray(root_quat, np.float64))[:, None]
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1)
 

@@ -1,6 +1,12 @@
 """The deployed policy of the evaluation: an exported ONNX actor, a checkpoint's flax actor, or a
 builtin test policy (``zero``, ``random-moe`` / ``random-mlp``), all called as
-``policy(obs (B, 884)) -> (action mean, gate weights | None)`` (:func:`load_policy`)."""
+``policy(obs (B, 884)) -> (action mean, gate weights | None)`` (:func:`load_policy`).
+
+Each policy carries the observation layout it was trained with (``policy.layout``, an
+``obs.ObsLayout``: ``obs (B, history x 221)``): an ONNX file's from its ``policy.json`` /
+graph input (``export.inspect_onnx``), a checkpoint's from its config (``env.history``,
+``export.checkpoint_layout``); the evaluator builds its history of that length
+(:func:`policy_layout`)."""
 
 from __future__ import annotations
 
@@ -16,14 +22,15 @@ import numpy as np
 from stablemimic_jax import networks as N
 from stablemimic_jax.eval_protocol import ROBOT
 from stablemimic_jax.export import (ACTION_CLIP, OBS_CLIP, PolicyFileError, actor_params_of, checkpoint_clips,
-                                    inspect_onnx, kind_of, normalizer_mean_std)
+                                    checkpoint_layout, inspect_onnx, kind_of, normalizer_mean_std)
+from stablemimic_jax.obs import LAYOUT, ObsLayout
 
 
 class OnnxPolicy:
     """onnxruntime session of an exported actor; ``__call__(obs (B, 884)) -> (mean, gate | None)``.
 
     The file is checked first (``export.inspect_onnx``: a parseable model, input ``obs``
-    ``(batch, 884)``, outputs ``action_mean`` (+ ``gate_weights`` for MoE), agreement with its
+    ``(batch, history x 221)``, ``layout`` its history's, outputs ``action_mean`` (+ ``gate_weights`` for MoE), agreement with its
     metadata JSON) and run once on a zero batch; any failure is a ``PolicyFileError`` with a
     one-line message. The graph is used as it is (its own clips, ``obs_clip``/``action_clip``;
     ``None`` for a graph exported before clipping)."""
@@ -32,6 +39,7 @@ class OnnxPolicy:
         import onnxruntime as ort
 
         info = inspect_onnx(path, metadata)
+        self.layout: ObsLayout = info["layout"]
         so = ort.SessionOptions()
         so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
@@ -39,11 +47,12 @@ class OnnxPolicy:
         try:
             self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
             self.outputs = [o.name for o in self.session.get_outputs()]
-            probe = dict(zip(self.outputs, self.session.run(None, {"obs": np.zeros((2, N.ACTOR_OBS), np.float32)})))
+            probe = dict(zip(self.outputs, self.session.run(None, {"obs": np.zeros((2, self.layout.actor_size),
+                                                                                       np.float32)})))
         except Exception as e:  # noqa: BLE001 (onnxruntime raises its own exception types)
             raise PolicyFileError(f"{path}: onnxruntime cannot run it ({type(e).__name__}: "
                                   f"{' '.join(str(e).split())[:200]})") from None
-        for name, width in (("action_mean", N.ACTION), ("gate_weights", 2)):
+        for name, width in (("action_mean", self.layout.num_actions), ("gate_weights", 2)):
             if name in probe and probe[name].shape != (2, width):
                 raise PolicyFileError(f"{path}: output {name!r} has shape {probe[name].shape} for a batch of 2, "
                                       f"expected (2, {width})")
@@ -61,15 +70,18 @@ class OnnxPolicy:
 class JaxPolicy:
     """The flax actor with its observation normalizer, jitted; same call as ``OnnxPolicy``.
     Deployed as exported: ``clip((obs - mean) / std, +-obs_clip)`` in, the mean clipped to
-    +-``action_clip`` out."""
+    +-``action_clip`` out. ``layout``: the observation layout it was trained with (default the
+    G1 with a history of 4)."""
 
     def __init__(self, kind: str, params: Mapping[str, Any], normalizer: Any = None, gate_tau: float = 1.0,
-                 name: str = "jax", obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP):
+                 name: str = "jax", obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP,
+                 layout: ObsLayout = LAYOUT):
         ap = actor_params_of(params)
         self.kind = kind or kind_of(ap)
         self.obs_clip, self.action_clip = float(obs_clip), float(action_clip)
-        nets = N.make_networks(self.kind, gate_tau=gate_tau)
-        mean, std = normalizer_mean_std(normalizer)
+        self.layout = layout
+        nets = N.make_networks(self.kind, gate_tau=gate_tau, layout=layout)
+        mean, std = normalizer_mean_std(normalizer, layout)
         mean, std = jnp.asarray(mean), jnp.asarray(std)
         actor = {"actor": ap}
         oc, ac = self.obs_clip, self.action_clip
@@ -148,6 +160,9 @@ def load_policy(path: str | os.PathLike):
       defaults 10 / 5 for configs without them);
     * ``zero`` -> :class:`ZeroPolicy`; ``random-moe`` / ``random-mlp`` (``random-moe:SEED``) ->
       a randomly initialized actor with an identity normalizer and the default clips.
+
+    The policy's ``layout`` is the one it was trained with: an ONNX file's from its metadata /
+    graph, a checkpoint's from its config's ``env.history`` (``export.checkpoint_layout``).
     """
     form, spec = resolve_policy(path)
     if form == "builtin":
@@ -168,11 +183,19 @@ def load_policy(path: str | os.PathLike):
     tau = float(out[3]) if len(out) > 3 else 1.0
     obs_clip, action_clip = checkpoint_clips(p)
     return JaxPolicy(kind, params, norm, gate_tau=tau, name=f"checkpoint:{p.name}", obs_clip=obs_clip,
-                     action_clip=action_clip)
+                     action_clip=action_clip, layout=checkpoint_layout(p))
+
+
+def policy_layout(policy, default: ObsLayout | None = None) -> ObsLayout:
+    """The observation layout ``policy`` takes (its ``layout``; ``default``, else the G1 with a
+    history of 4, for a policy object without one)."""
+    return getattr(policy, "layout", None) or default or LAYOUT
 
 
 def describe_policy(policy) -> dict:
-    """What a summary should record about the deployed policy (kind, file, clips)."""
+    """What a summary should record about the deployed policy (kind, file, clips, observation)."""
+    lay = policy_layout(policy)
     return {"name": getattr(policy, "name", None), "kind": getattr(policy, "kind", None),
             "file": getattr(policy, "path", None), "metadata": getattr(policy, "metadata_path", None),
-            "obs_clip": getattr(policy, "obs_clip", None), "action_clip": getattr(policy, "action_clip", None)}
+            "obs_clip": getattr(policy, "obs_clip", None), "action_clip": getattr(policy, "action_clip", None),
+            "obs_history": lay.history, "obs_size": lay.actor_size}

@@ -11,29 +11,22 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import mujoco
-
-from stablemimic_jax.eval_policy import load_policy
+from stablemimic_jax.eval_policy import load_policy, policy_layout
 from stablemimic_jax.eval_protocol import Reference, read_references, save_references
 from stablemimic_jax.evaluation import Runner, mujoco_log_to
 
 _WORKER: dict[str, Any] = {}
 
 
-def _log_to(folder: str | None) -> None:
-    """Worker processes: MuJoCo's log into ``folder`` (as :func:`mujoco_log_to`, for the
-    process's lifetime)."""
-    if folder is None:
-        return
-    cfg = mujoco.MjLogConfig.get()
-    cfg.logfile, cfg.logto_console, cfg.logto_file = str(Path(folder) / "MUJOCO_LOG.TXT"), False, True
-    cfg.set()
-    os.chdir(folder)
-
-
 def _worker_init(policy_spec: str, refs_path: str, log_dir: str | None = None) -> None:
-    _log_to(log_dir)
-    _WORKER["runner"] = Runner(load_policy(policy_spec), read_references(refs_path))
+    """One worker: MuJoCo's log into ``log_dir`` (:func:`mujoco_log_to`, entered for the
+    process's lifetime), the policy, and a runner building the policy's history length."""
+    if log_dir is not None:
+        stack = contextlib.ExitStack()
+        stack.enter_context(mujoco_log_to(log_dir))
+        _WORKER["log"] = stack  # kept open until the worker exits
+    policy = load_policy(policy_spec)
+    _WORKER["runner"] = Runner(policy, read_references(refs_path), layout=policy_layout(policy))
 
 
 def _worker_run(task: tuple) -> tuple:

@@ -9,10 +9,12 @@ Closed loop (``Runner``), matched to training (``env.G1Env`` with ``EnvConfig().
   +-``action_clip`` (``export``; a checkpoint evaluated directly gets the same clips from its
   config); joint targets ``default + ACTION_SCALE * a`` (the runner adds no clip of its own);
 * after the 4 ``mj_step`` calls, ``mj_kinematics``, ``mj_comPos``, ``mj_comVel`` (as
-  ``env.positions_and_velocities``) and the observation frame from the env's own pure functions
+  ``physics.positions_and_velocities``) and the observation frame from the env's own pure functions
   (``env.robot_view``, ``env.command_features``, ``env.proprio_features``), jitted once;
-* frame ``[command 64 | get-up 64 zeros | proprio 93]``, 4-frame history oldest first, at start
-  filled with the first frame repeated (as ``G1Env.reset``);
+* frame ``[command 64 | get-up 64 zeros | proprio 93]``, a history of the policy's length
+  (``policy.layout``: 4 frames by default, ``env.history`` of the checkpoint / ``policy.json``'s
+  ``observation.history``) oldest first, at start filled with the first frame repeated (as
+  ``G1Env.reset``);
 * the robot starts exactly at the command's start frame (root pose and velocity, joint angles and
   velocities of the reference; lifted so its lowest collision point is >= 2 mm above the floor,
   as the env's reset), no noise, randomization, action delay or early termination;
@@ -60,7 +62,7 @@ import numpy as np
 
 from stablemimic_jax import env as E
 from stablemimic_jax import physics as P
-from stablemimic_jax.eval_metrics import _yaw, analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
+from stablemimic_jax.eval_metrics import heading_yaw, analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
 from stablemimic_jax.eval_protocol import (DIVERGE_DISTANCE_M, DIVERGE_JOINT_RAD, DIVERGE_QACC, DT, FLOOR_MARGIN,
                                            HORIZON_S, MUJOCO_BAD_WARNINGS, PUSH_DURATION_S, PUSH_ONSET_S, ROBOT, ROOT,
                                            Reference)
@@ -72,7 +74,7 @@ from stablemimic_jax.eval_metrics import (PAPER_METHODS, PAPER_ROWS, PAPER_SOURC
                                           accel_error, aggregate_recovery, mjae, mjave, mpbpe, paper_label,
                                           pelvis_relative, pooled_window_metrics, window_metrics)
 from stablemimic_jax.eval_policy import (JaxPolicy, OnnxPolicy, ZeroPolicy, describe_policy, load_policy,  # noqa: F401
-                                         resolve_policy)
+                                         policy_layout, resolve_policy)
 from stablemimic_jax.eval_protocol import (DEFAULT_MOTIONS, DIRECTIONS, DISTURBANCES_FILE, FALL_HEIGHT,  # noqa: F401
                                            FALL_TILT_DEG, FORCE_RANGE, INIT_SECONDS, LIMBS, MAX_START_FRAME,
                                            N_SUBSTEPS, POST_FALL_S, RECOVER_HEIGHT_FRACTION, RECOVER_MPBPE_MM,
@@ -88,7 +90,8 @@ def mujoco_log_to(folder: str | os.PathLike):
 
     Sets ``mujoco.MjLogConfig`` (``logfile``, ``logto_console`` off) and, for anything that still
     writes to the working directory (``mju_writeLog``), runs the block with ``folder`` as the
-    working directory; both are restored on exit. Paths used inside must be absolute."""
+    working directory; both are restored on exit. Paths used inside must be absolute. The
+    evaluation's worker processes enter it for their whole lifetime (``eval_pool``)."""
     folder = Path(folder).resolve()
     folder.mkdir(parents=True, exist_ok=True)
     cfg = mujoco.MjLogConfig.get()  # a copy; .set() installs it
@@ -117,21 +120,30 @@ class Push:
     def world_force(self, torso_quat: np.ndarray) -> np.ndarray:
         """(3,) world force: ``direction`` in the heading (yaw) frame of ``torso_quat`` (w x y z),
         horizontal, of ``magnitude`` N (fixed at the onset for the whole push)."""
-        yaw = _yaw(np.asarray(torso_quat))
+        yaw = heading_yaw(np.asarray(torso_quat))
         c, s = np.cos(yaw), np.sin(yaw)
         dx, dy = self.direction
         return self.magnitude * np.array([c * dx - s * dy, s * dx + c * dy, 0.0])
 
 
 class Runner:
-    """Plain-MuJoCo closed loop for one policy (see the module docstring)."""
+    """Plain-MuJoCo closed loop for one policy (see the module docstring).
+
+    ``layout``: the observation layout of the frames and of the history handed to the policy;
+    default the policy's own (``policy.layout``: the history it was trained with), else
+    ``obs.make_layout(robot)``. A ``layout`` whose actor observation differs from the policy's
+    is a ValueError."""
 
     def __init__(self, policy, references: Sequence[Reference] = (), model: mujoco.MjModel | None = None,
                  robot: RobotSpec = ROBOT, layout: ObsLayout | None = None):
         self.policy = policy
         self.refs = list(references)
         self.robot = robot
-        self.layout = layout or make_layout(robot)
+        own = getattr(policy, "layout", None)
+        if layout is not None and own is not None and layout.actor_size != own.actor_size:
+            raise ValueError(f"layout of history {layout.history} (obs {layout.actor_size}), but the policy takes "
+                             f"history {own.history} (obs {own.actor_size})")
+        self.layout = layout or policy_layout(policy, make_layout(robot))
         self.model = model or robot.mj_model()
         m = self.model
         if abs(m.opt.timestep - robot.sim_dt) > 1e-12:
@@ -176,7 +188,8 @@ class Runner:
         P.mj_positions_and_velocities(self.model, self.data)
 
     def frame(self, ref: Reference, cmd_frame: int, last_action: np.ndarray, held: bool = False):
-        """(observation frame (221), key-body world linear velocities (K, 3)) of the current state.
+        """(observation frame (221: ``layout.frame_size``), key-body world linear velocities (K, 3))
+        of the current state.
         ``held``: the command is a frozen pose, so its joint velocities are zero."""
         d = self.data
         f32 = lambda a: np.asarray(a, np.float32)

@@ -5,7 +5,9 @@ the MoE actor, the gate. No critic, no log-std, no get-up library.
 
 Graph (all float32, dynamic batch):
 
-* input ``obs`` ``(batch, 884)``: 4 history frames x 221, oldest frame first (see ``policy.json``);
+* input ``obs`` ``(batch, 884)``: 4 history frames x 221, oldest frame first (see ``policy.json``;
+  another history ``h``, the trainer's ``env.history``, is ``(batch, h x 221)``: ``export(layout=...)``,
+  the layout of a checkpoint from :func:`deploy_layout`);
 * ``x = clip((obs - mean) / std, -obs_clip, obs_clip)``: the brax running-statistics
   normalization folded in as the first ``Sub`` / ``Div`` nodes, then a ``Clip`` node (output
   ``obs_clipped``) to +-``obs_clip`` (the trainer's ``ppo.obs_clip``, default 10);
@@ -42,7 +44,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from stablemimic_jax import g1
 from stablemimic_jax import networks as N
-from stablemimic_jax.obs import LAYOUT, ObsLayout
+from stablemimic_jax.obs import LAYOUT, ObsLayout, make_layout
 from stablemimic_jax.robot import RobotSpec
 
 OPSET = 17
@@ -66,6 +68,19 @@ def checkpoint_clips(path: str | os.PathLike) -> tuple[float, float]:
     return deploy_clips(resume_config(path))
 
 
+def deploy_layout(cfg: Any, robot: RobotSpec | None = None) -> ObsLayout:
+    """The observation layout a ``TrainConfig`` trained with (``obs.make_layout(robot,
+    cfg.env.history)``; configs without ``env.history`` get the default 4)."""
+    return make_layout(robot, int(getattr(getattr(cfg, "env", None), "history", LAYOUT.history)))
+
+
+def checkpoint_layout(path: str | os.PathLike) -> ObsLayout:
+    """``deploy_layout`` of a run folder's / checkpoint's / resume artifact's saved config."""
+    from stablemimic_jax.checkpoint import resume_config
+
+    return deploy_layout(resume_config(path))
+
+
 def check_clip(name: str, value: float) -> float:
     v = float(value)
     if not (np.isfinite(v) and v > 0.0):
@@ -73,9 +88,9 @@ def check_clip(name: str, value: float) -> float:
     return v
 
 
-def check_finite(params: Mapping[str, Any], normalizer: Any = None) -> None:
+def check_finite(params: Mapping[str, Any], normalizer: Any = None, layout: ObsLayout = LAYOUT) -> None:
     """ValueError naming the first actor parameter / normalizer entry that is not finite (or a
-    normalizer std <= 0)."""
+    normalizer std <= 0); the normalizer has ``layout.actor_size`` entries."""
     import jax
 
     for kp, leaf in jax.tree_util.tree_flatten_with_path(actor_params_of(params))[0]:
@@ -83,7 +98,7 @@ def check_finite(params: Mapping[str, Any], normalizer: Any = None) -> None:
         if not np.all(np.isfinite(a)):
             raise ValueError(f"actor parameter {jax.tree_util.keystr(kp)} has {int(np.sum(~np.isfinite(a)))} "
                              "non-finite value(s): refusing to export")
-    mean, std = normalizer_mean_std(normalizer)
+    mean, std = normalizer_mean_std(normalizer, layout)
     for name, a in (("mean", mean), ("std", std)):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"observation normalizer {name} has {int(np.sum(~np.isfinite(a)))} non-finite "
@@ -173,7 +188,7 @@ def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: floa
     if kind != kind_of(ap):
         raise ValueError(f"params are a {kind_of(ap)!r} actor, not {kind!r}")
     obs_clip, action_clip = check_clip("obs_clip", obs_clip), check_clip("action_clip", action_clip)
-    check_finite(params, normalizer)
+    check_finite(params, normalizer, layout)
     mean, std = normalizer_mean_std(normalizer, layout)
     b = _Builder()
     x = b.op("Sub", ["obs", b.const("obs_mean", mean[None])], "obs_centered")
@@ -263,26 +278,30 @@ def policy_metadata(kind: str, gate_tau: float = 1.0, onnx_file: str | None = No
 
 
 def export(params: Mapping[str, Any], normalizer: Any, out: str | os.PathLike, gate_tau: float = 1.0,
-           kind: str | None = None, obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP
-           ) -> tuple[Path, Path]:
+           kind: str | None = None, obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP,
+           layout: ObsLayout = LAYOUT) -> tuple[Path, Path]:
     """Write ``out`` (.onnx) and its metadata JSON next to it (``policy.onnx`` -> ``policy.json``);
-    returns both paths. Nothing is written when the graph cannot be built (e.g. non-finite params)."""
+    returns both paths. ``layout``: the observation layout the actor was trained with (a
+    checkpoint's: :func:`deploy_layout` / :func:`checkpoint_layout`). Nothing is written when the
+    graph cannot be built (e.g. non-finite params, a normalizer of another size)."""
     out = Path(out)
-    model = build_onnx(params, normalizer, gate_tau, kind, obs_clip, action_clip)
+    model = build_onnx(params, normalizer, gate_tau, kind, obs_clip, action_clip, layout)
     kind = model.graph.name.split("_")[1]
     out.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(out))
     meta = out.with_suffix(".json")  # policy.onnx -> policy.json
-    meta.write_text(json.dumps(policy_metadata(kind, gate_tau, out.name, obs_clip, action_clip), indent=2) + "\n")
+    meta.write_text(json.dumps(policy_metadata(kind, gate_tau, out.name, obs_clip, action_clip, layout=layout),
+                               indent=2) + "\n")
     return out, meta
 
 
-def random_policy(kind: str = "moe", seed: int = 0, gate_tau: float = 1.0):
-    """(params, identity normalizer) of a randomly initialized actor, for tests and dry runs."""
+def random_policy(kind: str = "moe", seed: int = 0, gate_tau: float = 1.0, layout: ObsLayout = LAYOUT):
+    """(params, identity normalizer) of a randomly initialized actor for ``layout``, for tests and
+    dry runs."""
     import jax
 
-    nets = N.make_networks(kind, gate_tau=gate_tau)
-    return nets.init(jax.random.PRNGKey(seed)), N.init_normalizer_params()
+    nets = N.make_networks(kind, gate_tau=gate_tau, layout=layout)
+    return nets.init(jax.random.PRNGKey(seed)), N.init_normalizer_params(layout=layout)
 
 
 # ====================================================================== reading a policy file back
@@ -311,19 +330,26 @@ def _clip_bounds(graph, output: str) -> tuple[float, float] | None:
     return None
 
 
-def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = None) -> dict:
+def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = None,
+                 robot: RobotSpec | None = None) -> dict:
     """Check that ``path`` is a deployable actor and return what the evaluator needs.
 
     Checks (each failure is a :class:`PolicyFileError` with a one-line message): the file parses
     as an ONNX model and passes ``onnx.checker``; exactly one graph input, float ``obs`` of shape
-    ``(batch, 884)``; outputs ``action_mean`` ``(batch, 29)`` and, for a MoE actor only,
+    ``(batch, h x 221)`` (``h`` history frames of the robot's frame; 884 for the default
+    ``h = 4``); outputs ``action_mean`` ``(batch, 29)`` and, for a MoE actor only,
     ``gate_weights`` ``(batch, 2)``, nothing else; the metadata JSON (``metadata``, default the
-    ``.json`` next to the ``.onnx`` when it exists) agrees: its ``inputs.obs`` is
-    ``[batch, 884]``, its outputs and actor kind are the graph's, and its recorded clips are the
-    graph's ``Clip`` bounds. Returns ``{"kind", "obs_clip", "action_clip", "metadata",
-    "metadata_path"}`` (a clip is ``None`` when the graph has no such ``Clip`` node, as in files
-    exported before clipping).
+    ``.json`` next to the ``.onnx`` when it exists) agrees: its ``observation.history`` /
+    ``frame_size`` / ``size`` are consistent (``size = history x frame_size``), its
+    ``inputs.obs`` is ``[batch, size]`` and the graph's input, its outputs and actor kind are the
+    graph's, and its recorded clips are the graph's ``Clip`` bounds. Returns ``{"kind",
+    "obs_clip", "action_clip", "layout", "metadata", "metadata_path"}``: ``layout`` is
+    ``obs.make_layout(robot, h)`` with the history of the metadata (else of the graph's input);
+    a clip is ``None`` when the graph has no such ``Clip`` node, as in files exported before
+    clipping.
     """
+    default = make_layout(robot)
+    frame = default.frame_size
     path = Path(path)
     if not path.is_file():
         raise PolicyFileError(f"{path}: ONNX policy not found")
@@ -336,18 +362,21 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
     init_names = {t.name for t in g.initializer}
     inputs = [i for i in g.input if i.name not in init_names]
     if len(inputs) != 1 or inputs[0].name != "obs":
-        raise PolicyFileError(f"{path}: expected one input 'obs' of shape [batch, {N.ACTOR_OBS}], got "
+        raise PolicyFileError(f"{path}: expected one input 'obs' of shape [batch, {default.actor_size}], got "
                               f"{[(i.name, _dims(i)) for i in inputs]}")
     obs = inputs[0]
     dims = _dims(obs)
-    if obs.type.tensor_type.elem_type != TensorProto.FLOAT or len(dims) != 2 or dims[1] != N.ACTOR_OBS:
-        raise PolicyFileError(f"{path}: input 'obs' must be float32 [batch, {N.ACTOR_OBS}], got "
+    if (obs.type.tensor_type.elem_type != TensorProto.FLOAT or len(dims) != 2 or not isinstance(dims[1], int)
+            or dims[1] <= 0 or dims[1] % frame):
+        raise PolicyFileError(f"{path}: input 'obs' must be float32 [batch, {default.actor_size}] "
+                              f"({default.history} history frames x {frame}; history h: [batch, h x {frame}]), got "
                               f"{TensorProto.DataType.Name(obs.type.tensor_type.elem_type)} {dims}")
+    history = dims[1] // frame
     outs = {o.name: _dims(o) for o in g.output}
     if set(outs) not in ({"action_mean"}, {"action_mean", "gate_weights"}):
         raise PolicyFileError(f"{path}: outputs {sorted(outs)}; expected 'action_mean' (+ 'gate_weights' for a "
                               "MoE actor)")
-    want = {"action_mean": N.ACTION, "gate_weights": 2}
+    want = {"action_mean": default.num_actions, "gate_weights": 2}
     for name, d in outs.items():
         if len(d) != 2 or d[1] != want[name]:
             raise PolicyFileError(f"{path}: output {name!r} must be [batch, {want[name]}], got {d}")
@@ -371,11 +400,14 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
             raise PolicyFileError(f"{meta_path}: unreadable policy metadata ({_one_line(e)})") from None
         if not isinstance(meta, dict):
             raise PolicyFileError(f"{meta_path}: policy metadata is not a JSON object")
+        m_hist, want_obs = _metadata_history(meta, meta_path, robot, frame)
+        want_obs = dims[1] if want_obs is None else want_obs
         m_obs = (meta.get("inputs") or {}).get("obs")
-        if not (isinstance(m_obs, list) and len(m_obs) == 2 and m_obs[1] == N.ACTOR_OBS):
-            raise PolicyFileError(f"{meta_path}: inputs.obs is {m_obs!r}, expected ['batch', {N.ACTOR_OBS}]")
+        if not (isinstance(m_obs, list) and len(m_obs) == 2 and m_obs[1] == want_obs):
+            raise PolicyFileError(f"{meta_path}: inputs.obs is {m_obs!r}, expected ['batch', {want_obs}]")
         if m_obs[1] != dims[1]:
-            raise PolicyFileError(f"{path}: input [batch, {dims[1]}] disagrees with {meta_path.name} {m_obs}")
+            raise PolicyFileError(f"{path}: input [batch, {dims[1]}] is {history} history frames x {frame}, but "
+                                  f"{meta_path.name} records observation.history {m_hist} (inputs.obs {m_obs})")
         m_outs = meta.get("outputs")
         if not isinstance(m_outs, dict) or set(m_outs) != set(outs):
             raise PolicyFileError(f"{path}: outputs {sorted(outs)} disagree with {meta_path.name} "
@@ -388,5 +420,24 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
                                                           or abs(float(meta[key]) - graph_value) > 1e-6):
                 raise PolicyFileError(f"{path}: {meta_path.name} records {key} {meta[key]} but the graph's "
                                       f"Clip is {graph_value}")
-    return {"kind": kind, "obs_clip": obs_clip, "action_clip": act_clip, "metadata": meta,
-            "metadata_path": str(meta_path) if meta is not None else None}
+    return {"kind": kind, "obs_clip": obs_clip, "action_clip": act_clip, "layout": make_layout(robot, history),
+            "metadata": meta, "metadata_path": str(meta_path) if meta is not None else None}
+
+
+def _metadata_history(meta: dict, meta_path: Path, robot: RobotSpec | None, frame: int
+                      ) -> tuple[int | None, int | None]:
+    """``(observation.history, observation size it implies)`` of a policy JSON (``(None, None)``
+    without ``observation.history``), checked against its ``frame_size`` / ``size``."""
+    ob = meta.get("observation")
+    h = ob.get("history") if isinstance(ob, dict) else None
+    if h is None:
+        return None, None
+    if isinstance(h, bool) or not isinstance(h, int) or h < 1:
+        raise PolicyFileError(f"{meta_path}: observation.history is {h!r}, expected a number of frames >= 1")
+    lay = make_layout(robot, h)
+    if ob.get("frame_size", frame) != frame:
+        raise PolicyFileError(f"{meta_path}: observation.frame_size is {ob['frame_size']!r}, expected {frame}")
+    if ob.get("size", lay.actor_size) != lay.actor_size:
+        raise PolicyFileError(f"{meta_path}: observation.size is {ob['size']!r}, expected {lay.actor_size} "
+                              f"(observation.history {h} x {frame})")
+    return h, lay.actor_size

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from stablemimic_jax import g1
-from stablemimic_jax.motion_io import MOTION_ARRAYS, Motion, MotionFormatError, _validate_motion
+from stablemimic_jax.motion_io import MOTION_ARRAYS, Motion, MotionFormatError, validate_motion
 
 # The segmentation rule (module docstring), one constant per number.
 SEGMENT_DOWN_HEIGHT = 0.45       # m: pelvis below this -> a "down" (fallen) frame
@@ -114,7 +114,7 @@ def _validated(motion: Mapping[str, Any]) -> Motion:
     if not isinstance(motion, Mapping):
         raise MotionFormatError(f"expected a motion dict, got {type(motion).__name__}")
     name = str(motion.get("clip_name", "motion"))
-    return _validate_motion(motion, f"motion {name!r}", name)
+    return validate_motion(motion, f"motion {name!r}", name)
 
 
 def find_getup_segments(motion: Mapping[str, Any]) -> list[GetupSegment]:

@@ -29,8 +29,8 @@ import numpy as np
 from flax import struct
 
 from stablemimic_jax import g1
-from stablemimic_jax.motion_io import (_BODY_WIDTH, MOTION_ARRAYS, PathLike, _open_npz, _split_library,
-                                       _validate_motion, find_csvs, model_body_names)
+from stablemimic_jax.motion_io import (BODY_WIDTH, MOTION_ARRAYS, PathLike, open_npz, split_library,
+                                       validate_motion, find_csvs, model_body_names)
 from stablemimic_jax.robot import RobotSpec
 
 # The motion API's most used names, re-exported from where they live (callers use ``motion.X``).
@@ -58,11 +58,11 @@ def load_motions(paths: PathLike | Sequence[PathLike]) -> list[Motion]:
     for item in items:
         path = Path(item)
         if path.suffix.lower() == ".npz":
-            data = _open_npz(path)
+            data = open_npz(path)
             if "clip_lengths" in data:
-                motions.extend(_split_library(data, path))
+                motions.extend(split_library(data, path))
             else:
-                motions.append(_validate_motion(data, str(path), path.stem))
+                motions.append(validate_motion(data, str(path), path.stem))
         elif path.is_dir() or path.suffix.lower() == ".csv":
             motions.extend(convert(load_csv(f), name=f.stem) for f in find_csvs(path))
         else:
@@ -129,7 +129,7 @@ class MotionLibrary:
         if not motions:
             raise ValueError("MotionLibrary needs at least one motion")
         spec = robot or g1.SPEC
-        clips = [_validate_motion(m, f"motion {i} ({m.get('clip_name', '?')})", f"clip{i}", spec)
+        clips = [validate_motion(m, f"motion {i} ({m.get('clip_name', '?')})", f"clip{i}", spec)
                  for i, m in enumerate(motions)]
         fps = {float(c["fps"][0]) for c in clips}
         if len(fps) != 1:
@@ -145,7 +145,7 @@ class MotionLibrary:
         body_idx = [model_bodies.index(b) for b in stored]
         cat = {}
         for key in MOTION_ARRAYS:
-            parts = [c[key][:, body_idx] if key in _BODY_WIDTH else c[key] for c in clips]
+            parts = [c[key][:, body_idx] if key in BODY_WIDTH else c[key] for c in clips]
             cat[key] = jnp.asarray(np.concatenate(parts), dtype=jnp.float32)
         lengths = np.array([len(c["joint_pos"]) for c in clips], dtype=np.int32)
         offsets = np.concatenate([[0], np.cumsum(lengths[:-1])]).astype(np.int32)

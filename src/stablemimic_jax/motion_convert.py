@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 
 from stablemimic_jax import g1
-from stablemimic_jax.motion_io import CSV_FPS, MOTION_FPS, Motion, _check_frames, _model_info
+from stablemimic_jax.motion_io import CSV_FPS, MOTION_FPS, Motion, check_frames, model_info
 
 
 # ----------------------------------------------------------------------------- quaternions (numpy, w x y z)
@@ -84,7 +84,7 @@ def convert(csv_array: np.ndarray, fps_in: float = CSV_FPS, fps_out: float = MOT
     Returns a motion dict (see the module docstring).
     """
     arr = np.asarray(csv_array, dtype=np.float64)
-    _check_frames(arr, name)
+    check_frames(arr, name)
     if not (fps_in > 0 and fps_out > 0):
         raise ValueError(f"{name}: fps must be positive, got fps_in={fps_in}, fps_out={fps_out}")
     num_in = arr.shape[0]
@@ -101,7 +101,7 @@ def convert(csv_array: np.ndarray, fps_in: float = CSV_FPS, fps_out: float = MOT
     root_pos = lin[:, 0:3]
     joint_pos = lin[:, 7:]
 
-    info = _model_info()
+    info = model_info()
     model = info.model
     data = mujoco.MjData(model)
     qpos = np.tile(model.qpos0, (n, 1))

@@ -18,7 +18,7 @@ BeyondMimic/mjlab motion-file keys::
 
 Arrays are float32. :func:`save_npz` / :func:`load_npz` store one motion per ``.npz``; every
 motion read or written is validated and reordered to the model's joints and bodies by name
-(:func:`_validate_motion`, errors are :class:`MotionFormatError`).
+(:func:`validate_motion`, errors are :class:`MotionFormatError`).
 
 Multi-clip ``.npz`` (:func:`save_library_npz`): the six motion arrays of all clips concatenated
 along time, plus ``fps`` (1,), ``joint_names``, ``body_names`` (shared by all clips),
@@ -54,7 +54,7 @@ JOINT_RANGE_SLACK = 0.2  # rad a CSV joint value may exceed the model's range by
 
 MOTION_ARRAYS: tuple[str, ...] = (
     "joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w")
-_BODY_WIDTH = {"body_pos_w": 3, "body_quat_w": 4, "body_lin_vel_w": 3, "body_ang_vel_w": 3}
+BODY_WIDTH = {"body_pos_w": 3, "body_quat_w": 4, "body_lin_vel_w": 3, "body_ang_vel_w": 3}
 
 class MotionFormatError(ValueError):
     """A motion file or array is malformed; the message names the file, row/column or field."""
@@ -72,7 +72,7 @@ class _ModelInfo:
 
 
 @functools.lru_cache(maxsize=1)
-def _model_info() -> _ModelInfo:
+def model_info() -> _ModelInfo:
     model = mujoco.MjModel.from_xml_path(str(g1.scene_xml()))
     body_names = tuple(
         mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, model.nbody))
@@ -97,7 +97,7 @@ def model_body_names(robot: RobotSpec | None = None) -> tuple[str, ...]:
     """All bodies of the robot's scene (default the G1) except the world, in model order (the
     motion body axis)."""
     if robot is None or robot is g1.SPEC:
-        return _model_info().body_names
+        return model_info().body_names
     return _robot_body_names(robot)
 
 
@@ -109,7 +109,7 @@ def _robot_body_names(robot: RobotSpec) -> tuple[str, ...]:
 
 # ----------------------------------------------------------------------------- CSV
 
-def _check_frames(arr: np.ndarray, source: str) -> None:
+def check_frames(arr: np.ndarray, source: str) -> None:
     """Validate a (T, 36) CSV-layout array; rows/columns in messages are 1-based."""
     if arr.ndim != 2 or arr.shape[1] != CSV_COLUMNS:
         raise MotionFormatError(
@@ -129,7 +129,7 @@ def _check_frames(arr: np.ndarray, source: str) -> None:
         raise MotionFormatError(
             f"{source}: row {r + 1}, columns 4-7: root quaternion (x, y, z, w) has norm "
             f"{norm[r]:.4f}, expected 1 (within {QUAT_NORM_TOL})")
-    rng = _model_info().joint_range
+    rng = model_info().joint_range
     joints = arr[:, 7:]
     excess = np.maximum(rng[:, 0] - joints, joints - rng[:, 1])
     bad = np.argwhere(excess > JOINT_RANGE_SLACK)
@@ -177,7 +177,7 @@ def load_csv(path: PathLike) -> np.ndarray:
                 f"{path}: row {r}, column {c + 1}: expected a number, got {cells[c]!r}{hint}"
             ) from None
     arr = np.asarray(rows, dtype=np.float64)
-    _check_frames(arr, str(path))
+    check_frames(arr, str(path))
     return arr
 
 
@@ -219,7 +219,7 @@ def _reorder(arr: np.ndarray, names: list[str], wanted: Sequence[str], source: s
     return np.take(arr, [names.index(w) for w in wanted], axis=axis)
 
 
-def _validate_motion(data: Mapping[str, Any], source: str, default_name: str,
+def validate_motion(data: Mapping[str, Any], source: str, default_name: str,
                      robot: RobotSpec | None = None) -> Motion:
     """Check fields and shapes, reorder joints/bodies to the model by name, return a motion dict
     (``robot``: whose joints and bodies, default the G1)."""
@@ -263,7 +263,7 @@ def _validate_motion(data: Mapping[str, Any], source: str, default_name: str,
             f"{source}: field 'body_pos_w' must have shape ({num_frames}, B, 3), got {bp.shape}")
     num_bodies = bp.shape[1]
     expected = {"joint_vel": (num_frames, num_joints)}
-    expected.update({k: (num_frames, num_bodies, w) for k, w in _BODY_WIDTH.items()})
+    expected.update({k: (num_frames, num_bodies, w) for k, w in BODY_WIDTH.items()})
     for key, shape in expected.items():
         if arrays[key].shape != shape:
             raise MotionFormatError(
@@ -284,7 +284,7 @@ def _validate_motion(data: Mapping[str, Any], source: str, default_name: str,
         if len(names) != num_bodies:
             raise MotionFormatError(
                 f"{source}: field 'body_names' has {len(names)} names but body arrays have {num_bodies} bodies")
-        for key in _BODY_WIDTH:
+        for key in BODY_WIDTH:
             arrays[key] = _reorder(arrays[key], names, model_bodies, source, "body_names", axis=1)
     elif num_bodies != len(model_bodies):
         raise MotionFormatError(
@@ -322,11 +322,11 @@ def _atomic_savez(path: PathLike, arrays: Mapping[str, Any]) -> None:
 
 def save_npz(path: PathLike, motion: Mapping[str, Any]) -> None:
     """Write one motion dict to ``path`` (validated first; temp file + os.replace)."""
-    m = _validate_motion(motion, f"motion {motion.get('clip_name', '?')!r}", Path(path).stem)
+    m = validate_motion(motion, f"motion {motion.get('clip_name', '?')!r}", Path(path).stem)
     _atomic_savez(path, {**m, "clip_name": np.array(m["clip_name"])})
 
 
-def _open_npz(path: PathLike) -> dict[str, np.ndarray]:
+def open_npz(path: PathLike) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise MotionFormatError(f"{path}: file not found" if not path.exists() else f"{path}: not a file")
@@ -344,17 +344,17 @@ def load_npz(path: PathLike) -> Motion:
     reordered to the model's bodies when ``body_names`` is present. Files without these names
     must already be in model order (BeyondMimic's Isaac Lab files are not: they need names).
     """
-    data = _open_npz(path)
+    data = open_npz(path)
     if "clip_lengths" in data:
         raise MotionFormatError(f"{path}: is a multi-clip library; read it with load_motions")
-    return _validate_motion(data, str(path), Path(path).stem)
+    return validate_motion(data, str(path), Path(path).stem)
 
 
 def save_library_npz(path: PathLike, motions: Sequence[Mapping[str, Any]]) -> None:
     """Write several motions into one multi-clip ``.npz`` (format in the module docstring)."""
     if not motions:
         raise MotionFormatError(f"{path}: no motions to save")
-    clips = [_validate_motion(m, f"motion {i} ({m.get('clip_name', '?')})", f"clip{i}")
+    clips = [validate_motion(m, f"motion {i} ({m.get('clip_name', '?')})", f"clip{i}")
              for i, m in enumerate(motions)]
     fps = {float(c["fps"][0]) for c in clips}
     if len(fps) != 1:
@@ -370,7 +370,7 @@ def save_library_npz(path: PathLike, motions: Sequence[Mapping[str, Any]]) -> No
     _atomic_savez(path, out)
 
 
-def _split_library(data: Mapping[str, np.ndarray], path: Path) -> list[Motion]:
+def split_library(data: Mapping[str, np.ndarray], path: Path) -> list[Motion]:
     for key in ("clip_names", "clip_lengths"):
         if key not in data:
             raise MotionFormatError(f"{path}: multi-clip library lacks field {key!r}")
@@ -389,5 +389,5 @@ def _split_library(data: Mapping[str, np.ndarray], path: Path) -> list[Motion]:
     motions = []
     for i, name in enumerate(names):
         clip = {k: data[k][bounds[i]:bounds[i + 1]] for k in MOTION_ARRAYS if k in data}
-        motions.append(_validate_motion({**shared, **clip, "clip_name": name}, f"{path} [clip {name}]", name))
+        motions.append(validate_motion({**shared, **clip, "clip_name": name}, f"{path} [clip {name}]", name))
     return motions

@@ -307,7 +307,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
 
 # ====================================================================== poses
 def qpos_from_motion(m: Mapping[str, Any], robot: RobotSpec = ROBOT) -> np.ndarray:
-    """(T, nq) qpos of a motion dict (``motion.convert`` / ``load_motions``): root pose + joints."""
+    """(T, nq) qpos of a motion dict (``motion_convert.convert`` / ``load_motions``): root pose + joints."""
     names = [str(b) for b in m["body_names"]]
     root = names.index(robot.root_body)
     return np.concatenate([m["body_pos_w"][:, root], m["body_quat_w"][:, root], m["joint_pos"]], axis=1).astype(np.float64)

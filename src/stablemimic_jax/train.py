@@ -31,6 +31,7 @@ from stablemimic_jax.checkpoint import (
     StructureError,
     atomic_write_text,
     complete_checkpoints,
+    env_steps_of,
     find_artifact,
     nonfinite_fields,
     restore_artifact,
@@ -43,7 +44,7 @@ from stablemimic_jax.checkpoint import (
 from stablemimic_jax.config import TrainConfig, config_to_dict, validate_config
 from stablemimic_jax.runctl import GUARD_METRIC, Interrupted, NonfiniteGuard, StopSignals, TrainingError
 from stablemimic_jax.runlog import RunLogger
-from stablemimic_jax.trainer import Trainer, TrainingState, env_steps_of
+from stablemimic_jax.trainer import Trainer, TrainingState
 
 
 class ResumeError(ValueError):

@@ -50,10 +50,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stablemimic_jax import g1
 from stablemimic_jax import networks as N
-from stablemimic_jax.checkpoint import all_finite, restore_checkpoint
+from stablemimic_jax.checkpoint import STEP_BASE, all_finite, env_steps_of, restore_checkpoint, strong_types
 from stablemimic_jax.config import TrainConfig, validate_config
 from stablemimic_jax.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
 from stablemimic_jax.rewards import REGIME_NAMES
+from stablemimic_jax.robot import RobotSpec
 from stablemimic_jax.runctl import GUARD_METRIC
 from stablemimic_jax.sampler import SamplerState, update_from_rollout
 
@@ -78,17 +79,9 @@ class TrainingState:
     rng: jax.Array            # PRNG key (raw uint32)
 
 
-_STEP_BASE = 1 << 30
-
-
-def env_steps_of(ts: TrainingState) -> int:
-    hi, lo = (int(v) for v in np.asarray(jax.device_get(ts.env_steps)))
-    return hi * _STEP_BASE + lo
-
-
 def _add_env_steps(c: jax.Array, n: int) -> jax.Array:
     lo = c[1] + n
-    return jnp.stack([c[0] + lo // _STEP_BASE, lo % _STEP_BASE]).astype(jnp.int32)
+    return jnp.stack([c[0] + lo // STEP_BASE, lo % STEP_BASE]).astype(jnp.int32)
 
 
 class Transition(NamedTuple):
@@ -115,11 +108,6 @@ class Transition(NamedTuple):
 
 _INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
               "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin")
-
-
-def _strong(tree):
-    """Drop weak types so that restored checkpoints match the compiled signatures exactly."""
-    return jax.tree.map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, tree)
 
 
 # ====================================================================== optimizer
@@ -165,8 +153,9 @@ class _Compiled:
 
 
 # ====================================================================== motions / trainer
-def load_libraries(cfg: TrainConfig):
-    """Command and get-up MotionLibrary (key bodies only). Raises MotionFormatError on bad files."""
+def load_libraries(cfg: TrainConfig, robot: RobotSpec = g1.SPEC):
+    """Command and get-up MotionLibrary (the robot's key bodies only). Raises MotionFormatError on
+    bad files."""
     from stablemimic_jax.getup_segments import segment_getups
     from stablemimic_jax.motion import MotionLibrary, load_motions
     from stablemimic_jax.motion_io import MOTION_ARRAYS
@@ -178,7 +167,7 @@ def load_libraries(cfg: TrainConfig):
         if cfg.clip_frames:
             motions = [{k: (v[:cfg.clip_frames] if k in MOTION_ARRAYS else v) for k, v in m.items()}
                        for m in motions]
-        return MotionLibrary.from_motions(motions, body_names=g1.KEY_BODIES)
+        return MotionLibrary.from_motions(motions, body_names=robot.key_bodies, robot=robot)
 
     return lib(cfg.motions), lib(cfg.getup_motions, cfg.segment_getups)
 
@@ -186,7 +175,7 @@ def load_libraries(cfg: TrainConfig):
 class Trainer:
     """Env, networks, optimizer and the compiled rollout / update / train_step of one config."""
 
-    def __init__(self, cfg: TrainConfig, command=None, getup=None):
+    def __init__(self, cfg: TrainConfig, command=None, getup=None, robot: RobotSpec = g1.SPEC):
         validate_config(cfg)
         from stablemimic_jax.env import G1Env  # heavy import (mujoco / mjx)
 
@@ -203,8 +192,8 @@ class Trainer:
         else:
             self.mesh = None
         if command is None or getup is None:
-            command, getup = load_libraries(cfg)
-        self.env = G1Env(command, getup, cfg.env)
+            command, getup = load_libraries(cfg, robot)
+        self.env = G1Env(command, getup, cfg.env, robot=robot)
         p = cfg.ppo
         self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=self.env.layout)
         self.optimizer = make_optimizer(p.max_grad_norm, p.learning_rate, p.grad_clip)
@@ -246,7 +235,7 @@ class Trainer:
         ts = TrainingState(params=params, opt_state=opt_state, normalizer=norm, sampler=sampler,
                            env_state=env_state, lr=jnp.asarray(self.cfg.ppo.learning_rate, jnp.float32),
                            iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros(2, jnp.int32), rng=k_run)
-        return _strong(ts)
+        return strong_types(ts)
 
     def init(self, seed: int | None = None, warmup: bool | None = None) -> TrainingState:
         """Fresh TrainingState; with ``ppo.normalizer_warmup`` the observation statistics are
@@ -265,7 +254,7 @@ class Trainer:
 
     def _warm_fn(self, ts: TrainingState, traj: "Transition") -> TrainingState:
         p = self.cfg.ppo
-        return _strong(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs),
+        return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs),
                                   env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps)))
 
     def abstract_state(self) -> TrainingState:
@@ -310,7 +299,7 @@ class Trainer:
         boot = self.networks.critic_apply(params, N.normalize(env_state.critic_obs, norm["critic"],
                                                                self.cfg.ppo.obs_clip))
         traj = Transition(bootstrap_value=boot, **out)
-        return _strong(ts.replace(env_state=env_state, rng=rng)), traj
+        return strong_types(ts.replace(env_state=env_state, rng=rng)), traj
 
     # ------------------------------------------------------------------ update
     def _update_fn(self, ts: TrainingState, traj: Transition):
@@ -331,7 +320,7 @@ class Trainer:
         ts = ts.replace(params=params, opt_state=opt_state, normalizer=new_norm, sampler=sampler, lr=lr,
                         iteration=ts.iteration + 1,
                         env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps), rng=rng)
-        return _strong(ts), metrics
+        return strong_types(ts), metrics
 
     def _advantages(self, traj: Transition) -> PPOBatch:
         """GAE over the rollout (failures cut, time-outs bootstrapped) -> the PPO batch."""
