@@ -70,6 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("--push/--plot/--command need --policy (a motion replay is kinematic)")
 
     from stablemimic_jax import render as R
+    from stablemimic_jax import render_rollout as RR
 
     cam = dict(distance=args.distance, elevation=args.elevation, azimuth=args.azimuth)
     try:
@@ -81,15 +82,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         from stablemimic_jax import evaluation as ev
 
         policy = ev.load_policy(args.policy)  # checked before anything is written
-        R.parse_push(args.push)
+        RR.parse_push(args.push)
         first_out = next(x for x in (args.out, args.strip, args.plot) if x is not None)
         command = args.command.resolve() if args.command is not None else None
         args.out, args.strip, args.plot = (x.resolve() if x is not None else None
                                            for x in (args.out, args.strip, args.plot))
         with ev.mujoco_log_to(first_out.resolve().parent) as log:
-            ro = R.push_rollout(policy, command, seconds=args.seconds or 6.0, push=args.push,
-                                onset_s=args.push_onset, duration_s=args.push_duration, start_s=args.start,
-                                clip=args.clip)
+            ro = RR.push_rollout(policy, command, seconds=args.seconds or 6.0, push=args.push,
+                                 onset_s=args.push_onset, duration_s=args.push_duration, start_s=args.start,
+                                 clip=args.clip)
         s = ro.summary
         print(f"{ro.label} on {ro.clip}: fell={s['fell']} fall_frame={s['fall_frame']} "
               f"recovered={s['success']} recovery_frame={s['recovery_frame']} diverged={ro.diverged} "
@@ -97,10 +98,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if ro.diverged:
             print(f"warning: the closed loop diverged at t = {ro.divergence['time_s']:.2f} s "
                   f"({ro.divergence['reason']}); the rollout stops there (MuJoCo's log: {log})", file=sys.stderr)
-        R.render_rollout(ro, args.out, width=args.width, height=args.height, fps=args.fps,
-                         strip_path=args.strip, strip_frames=args.strip_frames, ghost=not args.no_ghost, **cam)
+        RR.render_rollout(ro, args.out, width=args.width, height=args.height, fps=args.fps,
+                          strip_path=args.strip, strip_frames=args.strip_frames, ghost=not args.no_ghost, **cam)
         if args.plot is not None:
-            R.plot_rollout(ro, R.kernel_terms(ro) if args.plot_kernel else None, path=args.plot)
+            RR.plot_rollout(ro, RR.kernel_terms(ro) if args.plot_kernel else None, path=args.plot)
     except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -14,7 +14,7 @@ Motions default to the embedded ``motions/dance_default.csv`` (command) and
 ``motions/getup_prone.csv`` + ``motions/getup_supine.csv`` (get-up library). Output goes to
 ``--out`` (default ``runs/<preset>[-smoke]-<timestamp>``): config.json, metrics.csv, tb/,
 checkpoints/ and artifact/ (the compact resume artifact: everything but the env states, parts of
-at most 16 MiB; see ``stablemimic_jax.checkpoint``). Without ``--preset`` (the full size) the
+at most 16 MiB; see ``stablemimic_jax.artifact``). Without ``--preset`` (the full size) the
 plan is printed first: envs, iterations and a rough time / memory estimate.
 
 ``--resume PATH`` continues a run with its saved config (``--iterations``, ``--max-minutes``,

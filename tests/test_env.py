@@ -10,10 +10,11 @@ import pytest
 from stablemimic_jax import g1
 from stablemimic_jax import math as M
 from stablemimic_jax.config import KernelConfig, ResetConfig, RewardConfig
-from stablemimic_jax.env import (
-    COMMAND_DIM, CRITIC_DIM, FRAME_DIM, GETUP_DIM, KERNEL_TERMS, RECOVERY, TRACKING, TRANSITION,
-    gate_target_of, kernel_errors, kernel_from_errors, pose_similarity, task_reward, tracking_kernel)
+from stablemimic_jax.env import (COMMAND_DIM, CRITIC_DIM, FRAME_DIM, GETUP_DIM, RECOVERY, TRACKING, TRANSITION,
+                                 gate_target_of)
+from stablemimic_jax.kernels import KERNEL_TERMS, kernel_errors, kernel_from_errors, pose_similarity, tracking_kernel
 from stablemimic_jax.networks import gate_obs_from_actor_obs
+from stablemimic_jax.rewards import task_reward
 from stablemimic_jax.sampler import BinTable, bin_probabilities, sample_frame, update_failures
 
 from conftest import BATCH

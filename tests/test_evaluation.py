@@ -158,6 +158,7 @@ def test_runner_observation_matches_env_functions(stand_ref):
     from mujoco import mjx
 
     from stablemimic_jax import env as E
+    from stablemimic_jax import features as F
     from stablemimic_jax import physics as P
     from stablemimic_jax import motion
 
@@ -181,11 +182,11 @@ def test_runner_observation_matches_env_functions(stand_ref):
     cref = dict(joint_pos=lib.joint_pos[g], joint_vel=lib.joint_vel[g], pos=lib.body_pos_w[g][kb],
                 quat=lib.body_quat_w[g][kb])  # as G1Env._ref / _cmd_ref (align 0)
     key_ids = np.array([runner.model.body(n).id for n in g1.KEY_BODIES])
-    view = E.robot_view(dx.qpos, dx.qvel, dx.xpos, dx.xquat, dx.cvel, dx.subtree_com, key_ids,
+    view = F.robot_view(dx.qpos, dx.qvel, dx.xpos, dx.xquat, dx.cvel, dx.subtree_com, key_ids,
                         runner.model.body(g1.ROOT_BODY).id)
     anchor = g1.KEY_BODIES.index(g1.ANCHOR_BODY)
-    want = jnp.concatenate([E.command_features(cref, view, anchor), jnp.zeros(E.GETUP_DIM),
-                            E.proprio_features(view, jnp.asarray(last), jnp.asarray(g1.DEFAULT_JOINT_POS))])
+    want = jnp.concatenate([F.command_features(cref, view, anchor), jnp.zeros(E.GETUP_DIM),
+                            F.proprio_features(view, jnp.asarray(last), jnp.asarray(g1.DEFAULT_JOINT_POS))])
     np.testing.assert_allclose(frame, np.asarray(want), atol=2e-5, rtol=1e-5)
 
 

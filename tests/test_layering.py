@@ -23,7 +23,7 @@ def test_evaluator_export_and_checkpoint_io_do_not_import_the_trainer():
     code = (
         "import sys\n"
         "import stablemimic_jax.evaluation, stablemimic_jax.eval_pool, stablemimic_jax.export\n"
-        "import stablemimic_jax.checkpoint as C\n"
+        "import stablemimic_jax.checkpoint as C, stablemimic_jax.artifact\n"
         "from stablemimic_jax.config import config_to_dict, make_config\n"
         "cfg = make_config('moe', 'smoke')\n"
         "assert C.config_from_dict(config_to_dict(cfg)) == cfg  # what reading a checkpoint's config runs\n"
@@ -37,8 +37,8 @@ def test_evaluator_export_and_checkpoint_io_do_not_import_the_trainer():
 def test_config_and_checkpoint_sources_name_no_trainer_import():
     """No lazy ``from stablemimic_jax.train(er) import`` hides inside a function either."""
     src = REPO / "src" / "stablemimic_jax"
-    for name in ("config.py", "checkpoint.py", "paths.py", "export.py", "evaluation.py", "eval_protocol.py",
-                 "eval_metrics.py", "eval_policy.py", "eval_pool.py", "losses.py", "runlog.py"):
+    for name in ("config.py", "checkpoint.py", "artifact.py", "paths.py", "export.py", "evaluation.py",
+                 "eval_protocol.py", "eval_metrics.py", "eval_policy.py", "eval_pool.py", "losses.py", "runlog.py"):
         text = (src / name).read_text()
         for mod in TRAINER_MODULES:
             short = mod.rsplit(".", 1)[1]

@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from stablemimic_jax import render as R  # noqa: E402
+from stablemimic_jax import render_rollout as RR  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 GETUP = REPO / "motions" / "getup_prone.csv"
@@ -82,22 +83,22 @@ def test_gif_and_png_fallbacks(tmp_path, monkeypatch):
 
 
 def test_parse_push():
-    assert R.parse_push("+x:550") == ((1.0, 0.0), 550.0, "+x")
-    assert R.parse_push("-y:300.5")[:2] == ((0.0, -1.0), 300.5)
-    assert R.parse_push(None) is None
+    assert RR.parse_push("+x:550") == ((1.0, 0.0), 550.0, "+x")
+    assert RR.parse_push("-y:300.5")[:2] == ((0.0, -1.0), 300.5)
+    assert RR.parse_push(None) is None
     for bad in ("x:5", "+x", "+x:abc"):
         with pytest.raises(ValueError):
-            R.parse_push(bad)
+            RR.parse_push(bad)
 
 
 def test_push_rollout_ghost_and_overlay(tmp_path):
-    ro = R.push_rollout("random-moe", seconds=1.0, push="-y:550", onset_s=0.2)
+    ro = RR.push_rollout("random-moe", seconds=1.0, push="-y:550", onset_s=0.2)
     T = 51
     assert ro.qpos.shape == (T, 36) and ro.ref_qpos.shape == (T, 36) and ro.qvel.shape == (T, 35)
     assert ro.push_on.sum() == 10 and ro.push_on[10] and not ro.push_on[9]
     np.testing.assert_allclose(np.linalg.norm(ro.push_force[ro.push_on], axis=1), 550.0, rtol=1e-6)
     assert np.allclose(ro.gate.sum(1), 1.0, atol=1e-5) and ro.kind == "moe"
-    assert set(ro.state) <= set(R.STATE_NAMES) and ro.state[0] == "tracking"
+    assert set(ro.state) <= set(RR.STATE_NAMES) and ro.state[0] == "tracking"
     assert (np.array(ro.state) == "fallen").tolist() == (ro.fallen & ~np.isin(ro.state, ["recovered"])).tolist()
     # the recorded qpos is the runner's state: its root matches the runner's own record
     np.testing.assert_allclose(ro.qpos[:, :3], ro.rec["root_pos"], atol=1e-9)
@@ -110,23 +111,23 @@ def test_push_rollout_ghost_and_overlay(tmp_path):
         assert np.abs(plain.astype(int) - ghosted).mean() > 0.5, "ghost not drawn"
         assert np.abs(sr.render(ro.qpos[12]).astype(int) - pushed).mean() > 0.05, "push arrow not drawn"
 
-    res = R.render_rollout(ro, tmp_path / "ro.gif", width=W, height=H, fps=10, strip_path=tmp_path / "s.png",
-                           strip_frames=4, strip_size=(W, H))
+    res = RR.render_rollout(ro, tmp_path / "ro.gif", width=W, height=H, fps=10, strip_path=tmp_path / "s.png",
+                            strip_frames=4, strip_size=(W, H))
     _check_frames(res["frames"], 11)
     from PIL import Image
 
     assert np.asarray(Image.open(res["strip"])).shape == (H, 4 * W, 3)
     assert Image.open(res["video"]).n_frames == 11
 
-    terms = R.kernel_terms(ro)
+    terms = RR.kernel_terms(ro)
     assert terms["K"].shape == (T,) and np.all((terms["K"] >= 0) & (terms["K"] <= 1 + 1e-6))
     assert terms["K"][0] > 0.9  # starts on the reference (lifted by <= 2 mm, zero velocity error)
-    fig = R.plot_rollout(ro, terms, path=tmp_path / "plot.png")
+    fig = RR.plot_rollout(ro, terms, path=tmp_path / "plot.png")
     assert len(fig.axes) == 3 and (tmp_path / "plot.png").stat().st_size > 10_000
 
 
 def test_zero_policy_has_no_gate():
-    ro = R.push_rollout("zero", seconds=0.2, push=None)
+    ro = RR.push_rollout("zero", seconds=0.2, push=None)
     assert np.isnan(ro.gate).all() and not ro.push_on.any() and ro.push_label == ""
 
 
@@ -161,14 +162,14 @@ class _NanAfter:
 
 
 def test_diverged_rollout_stops_and_says_so(tmp_path):
-    ro = R.push_rollout(_NanAfter(10), seconds=1.0, push="+x:300", onset_s=0.1)
+    ro = RR.push_rollout(_NanAfter(10), seconds=1.0, push="+x:300", onset_s=0.1)
     assert ro.diverged and ro.divergence["frame"] == 11 and "non-finite" in ro.divergence["reason"]
     assert len(ro.time) == ro.qpos.shape[0] == len(ro.state) == 11 and ro.gate.shape == (11, 2)
     assert ro.summary["diverged"] and not ro.summary["success"]
-    lines, _ = R.overlay_lines(ro, 10)
+    lines, _ = RR.overlay_lines(ro, 10)
     assert any("DIVERGED" in (ln if isinstance(ln, str) else ln[0]) for ln in lines)
-    res = R.render_rollout(ro, tmp_path / "d.gif", width=W, height=H, fps=25, strip_path=tmp_path / "d.png",
-                           strip_frames=3, strip_size=(W, H))
+    res = RR.render_rollout(ro, tmp_path / "d.gif", width=W, height=H, fps=25, strip_path=tmp_path / "d.png",
+                            strip_frames=3, strip_size=(W, H))
     assert len(res["frames"]) == 6 and res["strip"].exists()
-    R.plot_rollout(ro, path=tmp_path / "d_plot.png")
+    RR.plot_rollout(ro, path=tmp_path / "d_plot.png")
     assert (tmp_path / "d_plot.png").exists()

@@ -30,6 +30,7 @@ if str(REPO) not in sys.path:  # `experiments` is a top-level folder of the repo
     sys.path.insert(0, str(REPO))
 
 from experiments import train as cli  # noqa: E402
+from stablemimic_jax import artifact as A  # noqa: E402
 from stablemimic_jax import checkpoint as C  # noqa: E402
 from stablemimic_jax import config as Cfg  # noqa: E402
 from stablemimic_jax import networks as N  # noqa: E402
@@ -356,22 +357,22 @@ def test_artifact_parts_manifest_and_atomic_swap(tmp_path, monkeypatch):
     cfg = Cfg.make_config("moe", "smoke")
     ts = _fake_state()
     limit = 512 * 1024  # the 1.2 MB leaf must be split over three parts
-    art = C.save_artifact(tmp_path, ts, cfg, part_limit=limit)
+    art = A.save_artifact(tmp_path, ts, cfg, part_limit=limit)
     assert art == (tmp_path / "artifact").resolve()
     manifest = json.loads((art / "manifest.json").read_text())
     assert manifest["iteration"] == 5 and manifest["env_steps"] == 80 and manifest["omitted"] == ["env_state"]
-    assert Cfg.config_from_dict(manifest["config"]) == cfg and C.artifact_config(tmp_path) == cfg
+    assert Cfg.config_from_dict(manifest["config"]) == cfg and A.artifact_config(tmp_path) == cfg
     files = sorted(p.name for p in art.iterdir())
     assert files == ["manifest.json"] + [f"part_{k:03d}.npz" for k in range(len(manifest["parts"]))]
     assert len(manifest["parts"]) >= 3
     for pm in manifest["parts"]:
         assert (art / pm["file"]).stat().st_size == pm["bytes"] <= limit
-        assert C._sha256(art / pm["file"]) == pm["sha256"]
+        assert A._sha256(art / pm["file"]) == pm["sha256"]
     rec = {r["path"]: r for r in manifest["leaves"]}
     assert not any(p.startswith(".env_state") for p in rec)
     assert len(rec[".params['a']"]["chunks"]) >= 3 and rec[".params['a']"]["shape"] == [300_000]
     assert rec[".rng"]["dtype"] == "<u4" and rec[".iteration"]["shape"] == []
-    _, arrays = C.read_artifact(art)
+    _, arrays = A.read_artifact(art)
     want = dict(zip(C.leaf_paths(ts.replace(env_state=None)), jax.tree.leaves(ts.replace(env_state=None))))
     assert sorted(arrays) == sorted(want)
     for k, x in want.items():
@@ -389,16 +390,16 @@ def test_artifact_parts_manifest_and_atomic_swap(tmp_path, monkeypatch):
         return real_savez(f, **arrays)
     monkeypatch.setattr(np, "savez", failing)
     with pytest.raises(OSError, match="No space"):
-        C.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
+        A.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
     monkeypatch.setattr(np, "savez", real_savez)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["artifact"]
-    assert C.read_artifact(tmp_path)[0]["iteration"] == 5
-    C.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
+    assert A.read_artifact(tmp_path)[0]["iteration"] == 5
+    A.save_artifact(tmp_path, ts2, cfg, part_limit=limit)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["artifact"]
-    assert C.read_artifact(tmp_path)[0]["iteration"] == 6
+    assert A.read_artifact(tmp_path)[0]["iteration"] == 6
     # a crash between the two renames of the swap: the complete hidden folder is found
     os.rename(tmp_path / "artifact", tmp_path / ".artifact.old-1-abcd")
-    assert C.find_artifact(tmp_path) == tmp_path / ".artifact.old-1-abcd"
+    assert A.find_artifact(tmp_path) == tmp_path / ".artifact.old-1-abcd"
     os.rename(tmp_path / ".artifact.old-1-abcd", tmp_path / "artifact")
 
     # damaged parts are refused, naming the file
@@ -406,16 +407,16 @@ def test_artifact_parts_manifest_and_atomic_swap(tmp_path, monkeypatch):
     data = part.read_bytes()
     part.write_bytes(data[:1000] + bytes([data[1000] ^ 0xFF]) + data[1001:])
     with pytest.raises(C.CheckpointError, match=r"part_001\.npz: sha256 differs"):
-        C.read_artifact(art)
+        A.read_artifact(art)
     part.write_bytes(data[: len(data) // 2])
     with pytest.raises(C.CheckpointError, match=r"part_001\.npz: .* bytes, the manifest says"):
-        C.read_artifact(art)
+        A.read_artifact(art)
     part.write_bytes(data)
 
     # nothing non-finite is ever written
     nan_ts = ts.replace(normalizer={"mean": jnp.full(4, jnp.nan), "std": jnp.ones(4)})
     with pytest.raises(C.NonFiniteStateError, match="normalizer"):
-        C.save_artifact(tmp_path / "nan", nan_ts, cfg)
+        A.save_artifact(tmp_path / "nan", nan_ts, cfg)
     with pytest.raises(C.NonFiniteStateError, match="normalizer"):
         C.save_checkpoint(tmp_path / "nan", nan_ts, cfg)
     assert not (tmp_path / "nan").exists()
@@ -514,11 +515,11 @@ def test_artifact_resume_matches_checkpoint_resume(tiny, tmp_path):
     assert len(sizes) == 2 and max(sizes) <= 16 * 2**20 and 25e6 < sum(sizes) < 30e6, sizes
 
     ck = tr.restore(run)
-    a = C.restore_artifact(art, tr)
+    a = A.restore_artifact(art, tr)
     _assert_equal_trees(_stored(ck), _stored(a))
     assert jax.tree.structure(a.env_state) == jax.tree.structure(ck.env_state)
     assert not np.array_equal(np.asarray(a.env_state.obs), np.asarray(ck.env_state.obs))  # re-reset
-    _assert_equal_trees(C.restore_artifact(art, tr).env_state, a.env_state)  # ... deterministically
+    _assert_equal_trees(A.restore_artifact(art, tr).env_state, a.env_state)  # ... deterministically
 
     # with the checkpoint's env states put back, the next update is the same, bit for bit
     a = a.replace(env_state=tr.restore(run).env_state)
@@ -639,7 +640,7 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
     assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000001", "ckpt_00000002"]
     for ck in C.complete_checkpoints(run):
         assert C.nonfinite_fields(tr.restore(ck)) == []
-    assert C.nonfinite_fields(C.restore_artifact(run, tr)) == []
+    assert C.nonfinite_fields(A.restore_artifact(run, tr)) == []
 
 
 def test_sigint_finishes_the_iteration_saves_and_resumes(tiny, tmp_path, monkeypatch, capsys):

@@ -22,6 +22,10 @@ Regimes (the paper's names):
 
 Everything the actor sees is deployable (no reference, no regime); the gate target, the hidden
 get-up reference and the critic features are training-only privileged signals.
+
+The pure pieces it is built from (shared with the plain-MuJoCo evaluator and render): `kernels`
+(the Gaussian kernel K), `features` (robot view, observation features), `randomization` (reset
+perturbation, domain randomization), `rewards` (the reward table).
 """
 
 from __future__ import annotations
@@ -40,8 +44,12 @@ from stablemimic_jax import math as M
 from stablemimic_jax import obs as O
 from stablemimic_jax import physics as P
 from stablemimic_jax import rewards as R
-from stablemimic_jax.config import EnvConfig, KernelConfig, RewardConfig
+from stablemimic_jax.config import EnvConfig
+from stablemimic_jax.features import (command_features, critic_body_features, lowest_geom_z, proprio_features,
+                                      robot_geom_extent, robot_view)
+from stablemimic_jax.kernels import KERNEL_TERMS, pose_similarity, relative_ref_positions, tracking_kernel
 from stablemimic_jax.motion import MotionLibrary, ReferenceFrame
+from stablemimic_jax.randomization import Randomization, perturbed_qpos_qvel, randomized_model, sample_randomization
 from stablemimic_jax.robot import RobotSpec
 from stablemimic_jax.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
 
@@ -62,16 +70,12 @@ FRAME_DIM = LAYOUT.frame_size               # 221 for the G1
 CRITIC_DIM = LAYOUT.critic_size             # 1428 for the G1
 
 
-@struct.dataclass
-class Randomization:
-    """Per-env physical randomization, applied to the nominal mjx.Model inside `step`."""
-
-    friction: jax.Array      # () floor-contact friction coefficient of every robot geom
-    kp_scale: jax.Array      # (J,)
-    kd_scale: jax.Array      # (J,)
-    torso_com: jax.Array     # (3,) offset of the torso's centre of mass
-    mass_scale: jax.Array    # (nbody,)
-    joint_offset: jax.Array  # (J,) default-pose (encoder) offset seen by the actor
+def gate_target_of(regime, alpha, recovered_like):
+    """Gate target y_t = (w_motion, w_recovery): tracking (1,0), recovery (0,1), transition
+    linear in alpha; a recovered-like reset keeps (1,0)."""
+    rec = jnp.where(regime == TRACKING, 0.0, jnp.where(regime == RECOVERY, 1.0, 1.0 - alpha))
+    rec = jnp.where(recovered_like, 0.0, rec)
+    return jnp.stack([1.0 - rec, rec]).astype(jnp.float32)
 
 
 @struct.dataclass
@@ -190,58 +194,16 @@ class G1Env:
 
     # ------------------------------------------------------------------ randomization
     def _sample_randomization(self, rng) -> Randomization:
-        rc = self.cfg.randomization
-        nb, nj = self.mj_model.nbody, self.num_joints
-        if not rc.enabled:
-            return Randomization(jnp.asarray(self.mj_model.geom_friction[self.robot_geoms[0], 0]),
-                                 jnp.ones(nj), jnp.ones(nj), jnp.zeros(3), jnp.ones(nb), jnp.zeros(nj))
-        k = jax.random.split(rng, 6)
-        u = lambda key, lo, hi, shape=(): jax.random.uniform(key, shape, minval=lo, maxval=hi)
-        com = jnp.asarray(rc.torso_com)
-        return Randomization(
-            friction=u(k[0], *rc.friction),
-            kp_scale=u(k[1], *rc.kp_scale, (nj,)),
-            kd_scale=u(k[2], *rc.kd_scale, (nj,)),
-            torso_com=u(k[3], -com, com, (3,)),
-            mass_scale=u(k[4], *rc.link_mass_scale, (nb,)).at[0].set(1.0),
-            joint_offset=u(k[5], -rc.joint_offset, rc.joint_offset, (nj,)))
+        return sample_randomization(rng, self.cfg.randomization, self.mj_model, self.robot_geoms, self.num_joints)
 
     def model_for(self, rand: Randomization) -> mjx.Model:
         """The per-env randomized model (vmapped over envs by the caller's vmap)."""
-        if not self.cfg.randomization.enabled:
-            return self.mjx_model
-        m = self.mjx_model
-        # A contact uses the larger friction of its two geoms: set the floor's too, so the sampled
-        # coefficient is the one every robot-floor contact sees.
-        fr = m.geom_friction.at[:, 0].set(rand.friction)
-        gain = m.actuator_gainprm.at[:, 0].multiply(rand.kp_scale)
-        bias = m.actuator_biasprm.at[:, 1].multiply(rand.kp_scale).at[:, 2].multiply(rand.kd_scale)
-        ipos = m.body_ipos.at[self.torso_body].add(rand.torso_com)
-        mass = m.body_mass * rand.mass_scale
-        inertia = m.body_inertia * rand.mass_scale[:, None]
-        return m.replace(geom_friction=fr, actuator_gainprm=gain, actuator_biasprm=bias,
-                         body_ipos=ipos, body_mass=mass, body_inertia=inertia)
+        return randomized_model(self.mjx_model, rand, self.torso_body, self.cfg.randomization.enabled)
 
     # ------------------------------------------------------------------ recovery reset
     def _perturbed_qpos_qvel(self, rng, ref):
         """State from a reference frame, perturbed by the recovery-reset table."""
-        rr = self.cfg.reset
-        k = jax.random.split(rng, 5)
-        r0 = self.robot.root_key
-        u = lambda key, lim: jax.random.uniform(key, jnp.shape(lim), minval=-jnp.asarray(lim),
-                                                maxval=jnp.asarray(lim))
-        root_pos = ref["pos"][r0] + u(k[0], jnp.array([rr.pos_xy, rr.pos_xy, rr.pos_z]))
-        d_rpy = u(k[1], jnp.array([rr.roll_pitch, rr.roll_pitch, rr.yaw]))
-        root_quat = M.normalize(M.quat_mul(M.quat_from_euler(d_rpy[0], d_rpy[1], d_rpy[2]), ref["quat"][r0]))
-        lin = ref["lin_vel"][r0] + u(k[2], jnp.array([rr.lin_vel_xy, rr.lin_vel_xy, rr.lin_vel_z]))
-        ang_w = ref["ang_vel"][r0] + u(k[3], jnp.array([rr.ang_vel_roll_pitch, rr.ang_vel_roll_pitch,
-                                                        rr.ang_vel_yaw]))
-        nj = self.num_joints
-        noise = u(k[4], jnp.full(nj, rr.joint_noise)) if rr.joint_noise_enabled else jnp.zeros(nj)
-        joints = jnp.clip(ref["joint_pos"] + noise, self.joint_lo, self.joint_hi)
-        qpos = jnp.concatenate([root_pos, root_quat, joints])
-        qvel = jnp.concatenate([lin, M.quat_rotate_inv(root_quat, ang_w), ref["joint_vel"]])
-        return qpos, qvel
+        return perturbed_qpos_qvel(rng, ref, self.cfg.reset, self.robot.root_key, self.joint_lo, self.joint_hi)
 
     def _lift_above_floor(self, model, data):
         """A reset never starts inside the floor: lift the root so the lowest point is >= margin."""
@@ -554,128 +516,3 @@ class G1Env:
                     is_transition=b, recovered=b, recovery_failed=b, tracking_failed=b, failed=b, timeout=b,
                     episode_length=i, episode_return=f, start_library=i,
                     final_critic_obs=jnp.zeros(self.layout.critic_size))
-
-
-# ====================================================================== shared pure functions
-KERNEL_TERMS = ("root_pos", "root_ori", "body_pos", "body_ori", "body_lin_vel", "body_ang_vel")
-
-
-def robot_geom_extent(m: mujoco.MjModel, floor_name: str = "floor"):
-    """Robot collision geoms (all but the floor) with each one's radius and capsule half-length
-    (0 for spheres): the inputs of `lowest_geom_z`."""
-    floor = m.geom(floor_name).id
-    geoms = np.array([g for g in range(m.ngeom) if g != floor])
-    half = np.where(m.geom_type[geoms] == int(mujoco.mjtGeom.mjGEOM_CAPSULE), m.geom_size[geoms, 1], 0.0)
-    return geoms, m.geom_size[geoms, 0].astype(np.float32), half.astype(np.float32)
-
-
-def lowest_geom_z(center_z, zaxis_z, radius, half_length):
-    """Lowest world z of spheres and capsules from their centre height and the z component of
-    their axis (numpy or jnp arrays: shared by the env and the plain-MuJoCo evaluator)."""
-    return center_z - radius - half_length * abs(zaxis_z)
-
-
-def robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, key_body_ids, root_body) -> dict:
-    """Key-body world poses and velocities from MuJoCo state arrays (MJX or plain MuJoCo)."""
-    kb = jnp.asarray(key_body_ids)
-    pos = xpos[kb]
-    ang = cvel[kb, :3]
-    lin_c = cvel[kb, 3:]
-    # cvel is the spatial velocity at the root subtree's centre of mass; move it to body origins.
-    offset = pos - subtree_com[root_body]
-    lin = lin_c + jnp.cross(ang, offset)
-    return dict(pos=pos, quat=xquat[kb], lin_vel=lin, ang_vel=ang, root_pos=qpos[:3], root_quat=qpos[3:7],
-                root_lin_vel=qvel[:3], root_ang_vel_b=qvel[3:6], joint_pos=qpos[7:], joint_vel=qvel[6:])
-
-
-def command_features(ref: dict, view: dict, anchor: int) -> jax.Array:
-    """Command block (64 for the G1) = ref joint pos J, ref joint vel J, ref anchor orientation in the
-    robot anchor frame (6D)."""
-    rel = M.quat_mul(M.quat_conj(view["quat"][anchor]), ref["quat"][anchor])
-    return jnp.concatenate([ref["joint_pos"], ref["joint_vel"], M.rot6d(rel)])
-
-
-def proprio_features(view: dict, last_action, default_pos) -> jax.Array:
-    """Proprio block (93 for the G1) = base ang vel 3, projected gravity 3, joint pos - default J,
-    joint vel J, last action J."""
-    return jnp.concatenate([view["root_ang_vel_b"], M.projected_gravity(view["root_quat"]),
-                            view["joint_pos"] - default_pos, view["joint_vel"], last_action])
-
-
-def relative_ref_positions(view: dict, ref: dict, anchor: int):
-    """Reference key bodies moved to the robot's anchor (xy, yaw) with the reference height."""
-    d_yaw = M.yaw_quat(M.quat_mul(view["quat"][anchor], M.quat_conj(ref["quat"][anchor])))
-    base = jnp.concatenate([view["pos"][anchor, :2], ref["pos"][anchor, 2:3]])
-    return base + M.quat_rotate(d_yaw[None], ref["pos"] - ref["pos"][anchor])
-
-
-def relative_ref_quats(view: dict, ref: dict, anchor: int):
-    d_yaw = M.yaw_quat(M.quat_mul(view["quat"][anchor], M.quat_conj(ref["quat"][anchor])))
-    return M.quat_mul(d_yaw[None], ref["quat"])
-
-
-def kernel_errors(view: dict, ref: dict, anchor: int, height_only: bool) -> dict:
-    """The six error families (squared; body families averaged over the key bodies)."""
-    dp = ref["pos"][anchor] - view["pos"][anchor]
-    root_pos = jnp.square(dp[2]) if height_only else jnp.sum(jnp.square(dp))
-    root_ori = jnp.square(M.quat_error_angle(ref["quat"][anchor], view["quat"][anchor]))
-    body_pos = jnp.mean(jnp.sum(jnp.square(relative_ref_positions(view, ref, anchor) - view["pos"]), -1))
-    body_ori = jnp.mean(jnp.square(M.quat_error_angle(relative_ref_quats(view, ref, anchor), view["quat"])))
-    lin = jnp.mean(jnp.sum(jnp.square(ref["lin_vel"] - view["lin_vel"]), -1))
-    ang = jnp.mean(jnp.sum(jnp.square(ref["ang_vel"] - view["ang_vel"]), -1))
-    return dict(root_pos=root_pos, root_ori=root_ori, body_pos=body_pos, body_ori=body_ori,
-                body_lin_vel=lin, body_ang_vel=ang)
-
-
-def kernel_from_errors(err: dict, kc: KernelConfig):
-    """K = sum_i w_i exp(-e_i / sigma_i^2); returns K and the per-family exp terms."""
-    terms = {n: jnp.exp(-err[n] / getattr(kc, f"sigma_{n}") ** 2) for n in KERNEL_TERMS}
-    k = sum(getattr(kc, f"w_{n}") * terms[n] for n in KERNEL_TERMS)
-    return k, terms
-
-
-POSE_TERMS = ("root_pos", "root_ori", "body_pos", "body_ori")
-
-
-def pose_similarity(terms: dict, kc: KernelConfig):
-    """Weighted mean of the four pose families' kernel terms, in [0, 1] (velocities left out)."""
-    total = sum(getattr(kc, f"w_{n}") for n in POSE_TERMS)
-    return sum(getattr(kc, f"w_{n}") * terms[n] for n in POSE_TERMS) / total
-
-
-def tracking_kernel(view: dict, ref: dict, kc: KernelConfig, anchor: int, height_only: bool):
-    """Gaussian-kernel similarity to a reference. `height_only`: the recovery kernel (root height
-    only for position, so a horizontally translated get-up is equally valid)."""
-    return kernel_from_errors(kernel_errors(view, ref, anchor, height_only), kc)
-
-
-def task_reward(regime, alpha, k_cmd, k_get, rc: RewardConfig):
-    """Per-second task rate of the regime the action was taken in (the three task terms of the
-    `rewards` table, unscaled by dt): tracking lambda_cmd K_cmd; recovery lambda_get K_get
-    (command term zero); transition alpha_t lambda_trans K_cmd."""
-    z = jnp.zeros(())  # the task terms read only the regime, alpha and kernels
-    ctx = R.RewardContext(regime=regime, alpha=alpha, k_cmd=k_cmd, k_get=k_get, action=z, last_action=z,
-                          joint_pos=z, soft_lo=z, soft_hi=z, self_contacts=jnp.zeros(()),
-                          joint_power=jnp.zeros(()), recovered=jnp.zeros((), bool))
-    return sum(t.weight * t.func(ctx) for t in R.reward_terms(rc) if t.name in R.TASK_TERMS)
-
-
-def gate_target_of(regime, alpha, recovered_like):
-    """Gate target y_t = (w_motion, w_recovery): tracking (1,0), recovery (0,1), transition
-    linear in alpha; a recovered-like reset keeps (1,0)."""
-    rec = jnp.where(regime == TRACKING, 0.0, jnp.where(regime == RECOVERY, 1.0, 1.0 - alpha))
-    rec = jnp.where(recovered_like, 0.0, rec)
-    return jnp.stack([1.0 - rec, rec]).astype(jnp.float32)
-
-
-def critic_body_features(view: dict, cmd: dict, get: dict, anchor: int) -> jax.Array:
-    """Key bodies x 36 features in the robot anchor frame (`obs.KEY_BODY_FEATURES`)."""
-    qa = view["quat"][anchor]
-    pa = view["pos"][anchor]
-    to_a = lambda v: M.quat_rotate_inv(qa[None], v)
-    ori = lambda q: M.rot6d(M.quat_mul(M.quat_conj(qa)[None], q))
-    feats = [to_a(view["pos"] - pa), ori(view["quat"]), to_a(view["lin_vel"]), to_a(view["ang_vel"]),
-             to_a(cmd["pos"] - pa), ori(cmd["quat"]), to_a(cmd["lin_vel"]),
-             to_a(get["pos"] - pa), ori(get["quat"])]
-    return jnp.concatenate(feats, axis=-1).reshape(-1)
-

@@ -10,7 +10,7 @@ Closed loop (``Runner``), matched to training (``env.G1Env`` with ``EnvConfig().
   config); joint targets ``default + ACTION_SCALE * a`` (the runner adds no clip of its own);
 * after the 4 ``mj_step`` calls, ``mj_kinematics``, ``mj_comPos``, ``mj_comVel`` (as
   ``physics.positions_and_velocities``) and the observation frame from the env's own pure functions
-  (``env.robot_view``, ``env.command_features``, ``env.proprio_features``), jitted once;
+  (``features.robot_view``, ``features.command_features``, ``features.proprio_features``), jitted once;
 * frame ``[command 64 | get-up 64 zeros | proprio 93]``, a history of the policy's length
   (``policy.layout``: 4 frames by default, ``env.history`` of the checkpoint / ``policy.json``'s
   ``observation.history``) oldest first, at start filled with the first frame repeated (as
@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from stablemimic_jax import env as E
+from stablemimic_jax import features as F
 from stablemimic_jax import physics as P
 from stablemimic_jax.eval_metrics import heading_yaw, analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
 from stablemimic_jax.eval_protocol import (DIVERGE_DISTANCE_M, DIVERGE_JOINT_RAD, DIVERGE_QACC, DT, FLOOR_MARGIN,
@@ -154,7 +154,7 @@ class Runner:
         self.key_body_ids = np.array([m.body(n).id for n in robot.key_bodies])
         self.root_body = m.body(robot.root_body).id
         self.torso_body = m.body(robot.anchor_body).id
-        self.robot_geoms, self.geom_r, self.geom_half = E.robot_geom_extent(m, robot.floor_geom)
+        self.robot_geoms, self.geom_r, self.geom_half = F.robot_geom_extent(m, robot.floor_geom)
         self.joint_lo, self.joint_hi = m.jnt_range[1:, 0], m.jnt_range[1:, 1]
         self.joint_limited = np.asarray(m.jnt_limited[1:], bool)
         self._bad_warnings = [(w, int(getattr(mujoco.mjtWarning, w))) for w in MUJOCO_BAD_WARNINGS]
@@ -178,7 +178,7 @@ class Runner:
         d.qvel[3:6] = ang
         d.qvel[6:] = ref.joint_vel[frame]
         P.mj_kinematics(self.model, d)
-        low = np.min(E.lowest_geom_z(d.geom_xpos[self.robot_geoms, 2], d.geom_xmat[self.robot_geoms, 8],
+        low = np.min(F.lowest_geom_z(d.geom_xpos[self.robot_geoms, 2], d.geom_xmat[self.robot_geoms, 8],
                                      self.geom_r, self.geom_half))
         d.qpos[2] += max(0.0, FLOOR_MARGIN - low)
         self.update_kinematics()
@@ -422,10 +422,10 @@ def make_frame_fn(key_body_ids: np.ndarray, root_body: int, robot: RobotSpec = R
 
     @jax.jit
     def frame_fn(qpos, qvel, xpos, xquat, cvel, subtree_com, ref_jp, ref_jv, ref_quat, last_action):
-        view = E.robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, kb, root_body)
+        view = F.robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, kb, root_body)
         ref = {"joint_pos": ref_jp, "joint_vel": ref_jv, "quat": ref_quat}
-        groups = {"command": E.command_features(ref, view, anchor),
-                  "proprio": E.proprio_features(view, last_action, default), **hidden}
+        groups = {"command": F.command_features(ref, view, anchor),
+                  "proprio": F.proprio_features(view, last_action, default), **hidden}
         return layout.frame(groups), view["lin_vel"]
 
     return frame_fn

@@ -124,3 +124,14 @@ def compute(ctx: RewardContext, rc: RewardConfig, dt: float) -> tuple[jax.Array,
     scale = step_scale(rc, dt)
     terms = {t.name: (scale * t.weight) * t.func(ctx) for t in reward_terms(rc)}
     return sum(terms.values()), terms
+
+
+def task_reward(regime, alpha, k_cmd, k_get, rc: RewardConfig):
+    """Per-second task rate of the regime the action was taken in (the three task terms of the
+    `rewards` table, unscaled by dt): tracking lambda_cmd K_cmd; recovery lambda_get K_get
+    (command term zero); transition alpha_t lambda_trans K_cmd."""
+    z = jnp.zeros(())  # the task terms read only the regime, alpha and kernels
+    ctx = RewardContext(regime=regime, alpha=alpha, k_cmd=k_cmd, k_get=k_get, action=z, last_action=z,
+                        joint_pos=z, soft_lo=z, soft_hi=z, self_contacts=jnp.zeros(()),
+                        joint_power=jnp.zeros(()), recovered=jnp.zeros((), bool))
+    return sum(t.weight * t.func(ctx) for t in reward_terms(rc) if t.name in TASK_TERMS)
