@@ -49,12 +49,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             if not args.checkpoint.exists():
                 raise FileNotFoundError(f"{args.checkpoint}: not found")
-            from stablemimic_jax.checkpoint import load_checkpoint_params
+            from stablemimic_jax.checkpoint import load_checkpoint_params, resume_config
             out = load_checkpoint_params(args.checkpoint)
             kind, params, norm = out[:3]
             tau = args.gate_tau or (float(out[3]) if len(out) > 3 else 1.0)
-            clips = export.checkpoint_clips(args.checkpoint)
-            layout = export.checkpoint_layout(args.checkpoint)
+            cfg = resume_config(args.checkpoint)
+            clips, layout = export.deploy_clips(cfg), export.deploy_layout(cfg)
         onnx_path, meta = export.export(params, norm, args.out, gate_tau=tau, kind=kind, obs_clip=clips[0],
                                         action_clip=clips[1], layout=layout)
     except (OSError, RuntimeError, ValueError, KeyError) as e:

@@ -55,12 +55,6 @@ from stablemimic_jax.motion_io import MotionFormatError
 from stablemimic_jax.runctl import Interrupted, TrainingError
 
 
-def observation_layout(history: int = 4) -> str:
-    from stablemimic_jax import obs
-
-    return obs.observation_layout(history)
-
-
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -222,7 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.dry_run:
         from stablemimic_jax import networks as N
         print(N.summary(trainer.init_params()))
-        print(observation_layout(cfg.env.history))
+        print(trainer.env.layout.describe())
         print(json.dumps(Cfg.config_to_dict(cfg)["ppo"], indent=None))
         return 0
 

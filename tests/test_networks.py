@@ -51,7 +51,7 @@ def test_obs_layout_sizes_against_the_paper() -> None:
     assert nz[0] == 58 and len(nz) == 6 + 3 + 3 + 29 + 29
     np.testing.assert_array_equal(export.gate_indices(), np.concatenate(
         [f * 221 + 128 + np.arange(93) for f in range(4)]))
-    assert "actor obs 884 = 4 history frames" in obs.observation_layout()
+    assert "actor obs 884 = 4 history frames" in obs.LAYOUT.describe()
 
 
 @pytest.mark.parametrize("history", [2, 6])

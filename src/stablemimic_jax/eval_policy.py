@@ -5,7 +5,7 @@ builtin test policy (``zero``, ``random-moe`` / ``random-mlp``), all called as
 Each policy carries the observation layout it was trained with (``policy.layout``, an
 ``obs.ObsLayout``: ``obs (B, history x 221)``): an ONNX file's from its ``policy.json`` /
 graph input (``export.inspect_onnx``), a checkpoint's from its config (``env.history``,
-``export.checkpoint_layout``); the evaluator builds its history of that length
+``export.deploy_layout``); the evaluator builds its history of that length
 (:func:`policy_layout`)."""
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import numpy as np
 
 from stablemimic_jax import networks as N
 from stablemimic_jax.eval_protocol import ROBOT
-from stablemimic_jax.export import (ACTION_CLIP, OBS_CLIP, PolicyFileError, actor_params_of, checkpoint_clips,
-                                    checkpoint_layout, inspect_onnx, kind_of, normalizer_mean_std)
+from stablemimic_jax.export import (ACTION_CLIP, OBS_CLIP, PolicyFileError, actor_params_of, deploy_clips,
+                                    deploy_layout, inspect_onnx, kind_of, normalizer_mean_std)
 from stablemimic_jax.obs import LAYOUT, ObsLayout
 
 
@@ -156,13 +156,13 @@ def load_policy(path: str | os.PathLike):
     * ``*.onnx`` -> :class:`OnnxPolicy` (checked; the graph as it is);
     * a run dir or checkpoint -> ``stablemimic_jax.checkpoint.load_checkpoint_params(path)``
       (``(kind, params, normalizer_params[, gate_tau])``) -> :class:`JaxPolicy` with the clips of
-      the checkpoint's config (``export.checkpoint_clips``: ``ppo.obs_clip``, ``env.action_clip``,
+      the checkpoint's config (``export.deploy_clips``: ``ppo.obs_clip``, ``env.action_clip``,
       defaults 10 / 5 for configs without them);
     * ``zero`` -> :class:`ZeroPolicy`; ``random-moe`` / ``random-mlp`` (``random-moe:SEED``) ->
       a randomly initialized actor with an identity normalizer and the default clips.
 
     The policy's ``layout`` is the one it was trained with: an ONNX file's from its metadata /
-    graph, a checkpoint's from its config's ``env.history`` (``export.checkpoint_layout``).
+    graph, a checkpoint's from its config's ``env.history`` (``export.deploy_layout``).
     """
     form, spec = resolve_policy(path)
     if form == "builtin":
@@ -176,14 +176,15 @@ def load_policy(path: str | os.PathLike):
     p = Path(spec)
     if form == "onnx":
         return OnnxPolicy(p)
-    from stablemimic_jax.checkpoint import load_checkpoint_params as loader  # checkpoint I/O, not the trainer
+    from stablemimic_jax.checkpoint import load_checkpoint_params, resume_config  # checkpoint I/O, not the trainer
 
-    out = loader(p)
+    out = load_checkpoint_params(p)
     kind, params, norm = out[:3]
     tau = float(out[3]) if len(out) > 3 else 1.0
-    obs_clip, action_clip = checkpoint_clips(p)
+    cfg = resume_config(p)  # the clips and the observation history it trained with
+    obs_clip, action_clip = deploy_clips(cfg)
     return JaxPolicy(kind, params, norm, gate_tau=tau, name=f"checkpoint:{p.name}", obs_clip=obs_clip,
-                     action_clip=action_clip, layout=checkpoint_layout(p))
+                     action_clip=action_clip, layout=deploy_layout(cfg))
 
 
 def policy_layout(policy, default: ObsLayout | None = None) -> ObsLayout:

@@ -61,24 +61,10 @@ def deploy_clips(cfg: Any) -> tuple[float, float]:
     return float(getattr(ppo, "obs_clip", OBS_CLIP)), float(getattr(env, "action_clip", ACTION_CLIP))
 
 
-def checkpoint_clips(path: str | os.PathLike) -> tuple[float, float]:
-    """``deploy_clips`` of a run folder's / checkpoint's / resume artifact's saved config."""
-    from stablemimic_jax.checkpoint import resume_config
-
-    return deploy_clips(resume_config(path))
-
-
 def deploy_layout(cfg: Any, robot: RobotSpec | None = None) -> ObsLayout:
     """The observation layout a ``TrainConfig`` trained with (``obs.make_layout(robot,
     cfg.env.history)``; configs without ``env.history`` get the default 4)."""
     return make_layout(robot, int(getattr(getattr(cfg, "env", None), "history", LAYOUT.history)))
-
-
-def checkpoint_layout(path: str | os.PathLike) -> ObsLayout:
-    """``deploy_layout`` of a run folder's / checkpoint's / resume artifact's saved config."""
-    from stablemimic_jax.checkpoint import resume_config
-
-    return deploy_layout(resume_config(path))
 
 
 def check_clip(name: str, value: float) -> float:
@@ -282,7 +268,7 @@ def export(params: Mapping[str, Any], normalizer: Any, out: str | os.PathLike, g
            layout: ObsLayout = LAYOUT) -> tuple[Path, Path]:
     """Write ``out`` (.onnx) and its metadata JSON next to it (``policy.onnx`` -> ``policy.json``);
     returns both paths. ``layout``: the observation layout the actor was trained with (a
-    checkpoint's: :func:`deploy_layout` / :func:`checkpoint_layout`). Nothing is written when the
+    checkpoint's: :func:`deploy_layout` of its config). Nothing is written when the
     graph cannot be built (e.g. non-finite params, a normalizer of another size)."""
     out = Path(out)
     model = build_onnx(params, normalizer, gate_tau, kind, obs_clip, action_clip, layout)

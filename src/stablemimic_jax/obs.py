@@ -230,8 +230,3 @@ def make_layout(robot: RobotSpec | None = None, history: int = 4) -> ObsLayout:
 
 
 LAYOUT = make_layout()  # the G1 with a history of 4: 884 / 372 / 1428
-
-
-def observation_layout(history: int = 4, robot: RobotSpec | None = None) -> str:
-    """The dry-run printout (``experiments/train.py --dry-run``)."""
-    return make_layout(robot, history).describe()
