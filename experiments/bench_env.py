@@ -23,10 +23,10 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from stablemimic_jax.env import G1Env
+from stablemimic_jax.envs.env import G1Env
 from stablemimic_jax.config import make_config
 from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS
-from stablemimic_jax.trainer import load_libraries
+from stablemimic_jax.learning.ppo import load_libraries
 
 
 def _time(fn, *args):

@@ -22,7 +22,7 @@ import numpy as np
 from mujoco import mjx
 from mujoco.mjx._src import collision_driver
 
-from stablemimic_jax import g1
+from stablemimic_jax.robots import g1
 
 
 def pair_counts(m: mujoco.MjModel) -> dict:

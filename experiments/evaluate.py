@@ -14,7 +14,7 @@ that disagrees with its ``policy.json``) is one ``error:`` line on stderr and ex
 ``--motions`` takes what ``motion.load_motions`` takes; ``dance`` is the LAFAN1 dance subset
 (``motion.SUBSETS``) in ``../shared/data/lafan1_g1``; default: the embedded
 ``motions/dance_default.csv``. Definitions (initialization interval, push onset, fall and success
-rules, the 3 s window, divergence) are in ``stablemimic_jax.evaluation``'s docstring and repeated
+rules, the 3 s window, divergence) are in ``stablemimic_jax.evaluation.runner``'s docstring and repeated
 in ``DIR/summary.json`` and in the table captions.
 
 A diverged rollout (non-finite policy output, MuJoCo instability warning, huge ``qacc``, a body
@@ -156,7 +156,7 @@ def _nanmean(xs) -> float | None:
 
 def paper_rows(table: str, label_key: str) -> list[dict]:
     """The paper's rows of one table ("paper (reported)"; only the values ``PAPER_ROWS`` has)."""
-    from stablemimic_jax import evaluation as ev
+    from stablemimic_jax.evaluation import runner as ev
 
     rows = []
     for m in ev.PAPER_METHODS:
@@ -169,7 +169,7 @@ def paper_rows(table: str, label_key: str) -> list[dict]:
 
 
 def paper_note(table: str) -> str:
-    from stablemimic_jax import evaluation as ev
+    from stablemimic_jax.evaluation import runner as ev
 
     have = {m: v for m, v in ev.PAPER_ROWS[table].items() if v}
     found = "; ".join(f"{m}: {', '.join(sorted(v))}" for m, v in have.items()) or "none"
@@ -179,7 +179,7 @@ def paper_note(table: str) -> str:
 
 def recovery_rule(horizon_s: float) -> str:
     """The fall and success rules with their thresholds (the recovery tables' captions)."""
-    from stablemimic_jax import evaluation as ev
+    from stablemimic_jax.evaluation import runner as ev
 
     return (f"Fall: first frame with pelvis height < {ev.FALL_HEIGHT:.2f} m or pelvis tilt > {ev.FALL_TILT_DEG:g} deg. "
             f"Recovered: after the fall and after the push, {ev.RECOVER_WINDOW_S:g} s of consecutive frames with "
@@ -191,8 +191,8 @@ def recovery_rule(horizon_s: float) -> str:
 # ----------------------------------------------------------------------------- protocols
 
 def tracking(args, policy_spec, refs, out: Path) -> dict:
-    from stablemimic_jax import evaluation as ev
-    from stablemimic_jax.eval_pool import run_tasks
+    from stablemimic_jax.evaluation import runner as ev
+    from stablemimic_jax.evaluation.pool import run_tasks
 
     tasks = [("tracking", i, {"max_seconds": args.max_seconds}) for i in range(len(refs))]
     print(f"[tracking] {len(tasks)} clip(s), {sum(r.length for r in refs)} frames", file=sys.stderr)
@@ -226,8 +226,8 @@ def tracking(args, policy_spec, refs, out: Path) -> dict:
 
 
 def recovery(args, policy_spec, refs, out: Path) -> dict:
-    from stablemimic_jax import evaluation as ev
-    from stablemimic_jax.eval_pool import run_tasks
+    from stablemimic_jax.evaluation import runner as ev
+    from stablemimic_jax.evaluation.pool import run_tasks
 
     dist = ev.load_disturbances(args.disturbances)
     trials = dist["trials"][: args.trials] if args.trials else dist["trials"]
@@ -364,7 +364,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--name", default=None, help="policy name in the tables")
     args = p.parse_args(argv)
 
-    from stablemimic_jax import evaluation as ev
+    from stablemimic_jax.evaluation import runner as ev
 
     args.disturbances = args.disturbances or ev.DISTURBANCES_FILE
     t0 = time.perf_counter()

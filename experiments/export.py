@@ -3,7 +3,7 @@
     python -m experiments.export RUN_DIR_OR_CHECKPOINT --out policy.onnx
     python -m experiments.export --random moe --out /tmp/policy.onnx   # random-init actor (tests)
 
-A run dir / checkpoint is read with ``stablemimic_jax.checkpoint.load_checkpoint_params(path)`` ->
+A run dir / checkpoint is read with ``stablemimic_jax.runs.checkpoint.load_checkpoint_params(path)`` ->
 ``(kind, params, normalizer_params[, gate_tau])``; the deployed clips come from its saved config
 (``ppo.obs_clip``, ``env.action_clip``; 10 and 5 for configs without them) and go into the graph
 (``Clip`` nodes) and ``policy.json``, and so does its observation history (``env.history``, default
@@ -37,8 +37,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.history is not None and args.random is None:
         parser.error("--history is for --random (a checkpoint's history is its config's env.history)")
 
-    from stablemimic_jax import export
-    from stablemimic_jax.obs import make_layout
+    from stablemimic_jax.deploy import export
+    from stablemimic_jax.envs.obs import make_layout
 
     try:
         if args.random:
@@ -49,7 +49,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             if not args.checkpoint.exists():
                 raise FileNotFoundError(f"{args.checkpoint}: not found")
-            from stablemimic_jax.checkpoint import load_checkpoint_params, resume_config
+            from stablemimic_jax.runs.checkpoint import load_checkpoint_params, resume_config
             out = load_checkpoint_params(args.checkpoint)
             kind, params, norm = out[:3]
             tau = args.gate_tau or (float(out[3]) if len(out) > 3 else 1.0)

@@ -4,7 +4,7 @@
     python -m experiments.prepare_motions --lafan-dir DIR --out-dir OUTDIR [--print-segments]
 
 The second form writes OUTDIR/dance.npz and OUTDIR/getup.npz from the clips of
-``stablemimic_jax.motion.SUBSETS``, plus the get-up clips cut into fall-to-stand segments
+``stablemimic_jax.motion.library.SUBSETS``, plus the get-up clips cut into fall-to-stand segments
 (``motion.segment_getups``): OUTDIR/getup_segments.npz (one clip per segment) and its segment
 table OUTDIR/getup_segments.md (Markdown; ``--print-segments`` also prints it). Bad input prints
 ``error: <message>`` and exits with 2.
@@ -18,7 +18,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from stablemimic_jax import getup_segments, motion, motion_io
+from stablemimic_jax.motion import getup_segments
+from stablemimic_jax.motion import library as motion
+from stablemimic_jax.motion import io as motion_io
 
 
 def _convert_files(files: Sequence[Path]) -> list[motion.Motion]:

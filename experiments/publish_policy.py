@@ -52,9 +52,9 @@ def _sum_col(header, rows, name) -> float:
 
 
 def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None, log: Path | None = None) -> Path:
-    from stablemimic_jax import export
-    from stablemimic_jax.artifact import find_artifact, read_manifest
-    from stablemimic_jax.checkpoint import load_checkpoint_params, run_folder_of
+    from stablemimic_jax.deploy import export
+    from stablemimic_jax.runs.artifact import find_artifact, read_manifest
+    from stablemimic_jax.runs.checkpoint import load_checkpoint_params, run_folder_of
     from stablemimic_jax.config import config_from_dict
 
     art = find_artifact(src)

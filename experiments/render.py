@@ -69,8 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.motion is not None and (args.push or args.plot or args.command):
         p.error("--push/--plot/--command need --policy (a motion replay is kinematic)")
 
-    from stablemimic_jax import render as R
-    from stablemimic_jax import render_rollout as RR
+    from stablemimic_jax.viz import render as R
+    from stablemimic_jax.viz import rollouts as RR
 
     cam = dict(distance=args.distance, elevation=args.elevation, azimuth=args.azimuth)
     try:
@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             height=args.height, fps=args.fps, strip_path=args.strip,
                             strip_frames=args.strip_frames, clip=args.clip, **cam)
             return 0
-        from stablemimic_jax import evaluation as ev
+        from stablemimic_jax.evaluation import runner as ev
 
         policy = ev.load_policy(args.policy)  # checked before anything is written
         RR.parse_push(args.push)

@@ -14,7 +14,7 @@ Motions default to the embedded ``motions/dance_default.csv`` (command) and
 ``motions/getup_prone.csv`` + ``motions/getup_supine.csv`` (get-up library). Output goes to
 ``--out`` (default ``runs/<preset>[-smoke]-<timestamp>``): config.json, metrics.csv, tb/,
 checkpoints/ and artifact/ (the compact resume artifact: everything but the env states, parts of
-at most 16 MiB; see ``stablemimic_jax.artifact``). Without ``--preset`` (the full size) the
+at most 16 MiB; see ``stablemimic_jax.runs.artifact``). Without ``--preset`` (the full size) the
 plan is printed first: envs, iterations and a rough time / memory estimate.
 
 ``--resume PATH`` continues a run with its saved config (``--iterations``, ``--max-minutes``,
@@ -47,12 +47,12 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from stablemimic_jax import checkpoint as C
+from stablemimic_jax.runs import checkpoint as C
 from stablemimic_jax import config as Cfg
-from stablemimic_jax import train as T
-from stablemimic_jax import trainer as TR
-from stablemimic_jax.motion_io import MotionFormatError
-from stablemimic_jax.runctl import Interrupted, TrainingError
+from stablemimic_jax.runs import train as T
+from stablemimic_jax.learning import ppo as TR
+from stablemimic_jax.motion.io import MotionFormatError
+from stablemimic_jax.runs.runctl import Interrupted, TrainingError
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -214,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         start = C.resume_source(args.resume).iteration if args.resume is not None else 0
         print(plan(cfg, trainer, start), flush=True)
     if args.dry_run:
-        from stablemimic_jax import networks as N
+        from stablemimic_jax.learning import networks as N
         print(N.summary(trainer.init_params()))
         print(trainer.env.layout.describe())
         print(json.dumps(Cfg.config_to_dict(cfg)["ppo"], indent=None))

@@ -45,7 +45,8 @@ def lafan() -> Path:
 def libraries(lafan):
     """(command, get-up) libraries, key bodies only: one real dance clip, and one real get-up clip
     cut into its fall-to-stand segments (as the trainer's default ``segment_getups=True`` does)."""
-    from stablemimic_jax import g1, motion
+    from stablemimic_jax.robots import g1
+    from stablemimic_jax.motion import library as motion
 
     clip = lambda name: motion.convert(motion.load_csv(lafan / f"{name}.csv"), name=name)
     segments, _ = motion.segment_getups([clip("fallAndGetUp1_subject1")])
@@ -57,7 +58,7 @@ class EnvBatch:
     """One G1Env with jitted, vmapped reset/step at batch BATCH, compiled once per session."""
 
     def __init__(self, libraries):
-        from stablemimic_jax.env import G1Env
+        from stablemimic_jax.envs.env import G1Env
 
         self.env = G1Env(*libraries)
         self.sampler = self.env.init_sampler()

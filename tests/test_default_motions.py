@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from stablemimic_jax import g1
+from stablemimic_jax.robots import g1
 
 MOTIONS = Path(__file__).resolve().parents[1] / "motions"
 FPS = 30

@@ -7,15 +7,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stablemimic_jax import g1
+from stablemimic_jax.robots import g1
 from stablemimic_jax import math as M
 from stablemimic_jax.config import KernelConfig, ResetConfig, RewardConfig
-from stablemimic_jax.env import (COMMAND_DIM, CRITIC_DIM, FRAME_DIM, GETUP_DIM, RECOVERY, TRACKING, TRANSITION,
+from stablemimic_jax.envs.env import (COMMAND_DIM, CRITIC_DIM, FRAME_DIM, GETUP_DIM, RECOVERY, TRACKING, TRANSITION,
                                  gate_target_of)
-from stablemimic_jax.kernels import KERNEL_TERMS, kernel_errors, kernel_from_errors, pose_similarity, tracking_kernel
-from stablemimic_jax.networks import gate_obs_from_actor_obs
-from stablemimic_jax.rewards import task_reward
-from stablemimic_jax.sampler import BinTable, bin_probabilities, sample_frame, update_failures
+from stablemimic_jax.envs.kernels import KERNEL_TERMS, kernel_errors, kernel_from_errors, pose_similarity, tracking_kernel
+from stablemimic_jax.learning.networks import gate_obs_from_actor_obs
+from stablemimic_jax.envs.rewards import task_reward
+from stablemimic_jax.envs.sampler import BinTable, bin_probabilities, sample_frame, update_failures
 
 from conftest import BATCH
 
@@ -246,11 +246,13 @@ def test_random_steps_stay_finite_and_do_not_recompile(env_batch):
 def test_toy_23dof_robot_spec_builds_an_env_that_steps():
     """A second RobotSpec (the G1 without its 6 wrist joints, removed from the MJCF with MjSpec)
     and motions with those joint columns dropped: the env, its layout and the networks follow."""
-    from stablemimic_jax import networks as N
-    from stablemimic_jax import obs, paths, robot
+    from stablemimic_jax.learning import networks as N
+    from stablemimic_jax.envs import obs
+    from stablemimic_jax import paths
+    from stablemimic_jax.robots import spec as robot
     from stablemimic_jax.config import EnvConfig
-    from stablemimic_jax.env import G1Env
-    from stablemimic_jax.motion import MotionLibrary, load_motions
+    from stablemimic_jax.envs.env import G1Env
+    from stablemimic_jax.motion.library import MotionLibrary, load_motions
 
     keep = tuple(j for j in g1.JOINT_NAMES if "wrist" not in j)
     spec = robot.joint_subset(g1.SPEC, keep)
@@ -286,7 +288,7 @@ def test_self_contacts_count_the_same_in_mjx_and_c_mujoco():
     import mujoco
     from mujoco import mjx
 
-    from stablemimic_jax import physics as P
+    from stablemimic_jax.sim import physics as P
 
     m = g1.SPEC.mj_model()
     floor = m.geom("floor").id

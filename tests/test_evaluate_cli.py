@@ -21,10 +21,10 @@ if str(REPO) not in sys.path:  # `experiments` is a top-level folder of the repo
 from experiments import evaluate as eval_cli  # noqa: E402
 from experiments import export as export_cli  # noqa: E402
 from experiments import render as render_cli  # noqa: E402
-from stablemimic_jax import evaluation as ev  # noqa: E402
-from stablemimic_jax import export  # noqa: E402
-from stablemimic_jax import g1  # noqa: E402
-from stablemimic_jax import networks as N  # noqa: E402
+from stablemimic_jax.evaluation import runner as ev  # noqa: E402
+from stablemimic_jax.deploy import export  # noqa: E402
+from stablemimic_jax.robots import g1  # noqa: E402
+from stablemimic_jax.learning import networks as N  # noqa: E402
 
 FAST = ["--workers", "1", "--max-seconds", "2.5", "--trials", "2"]
 
@@ -318,7 +318,7 @@ class _Sabotage:
 
 @pytest.fixture(scope="module")
 def stand():
-    from stablemimic_jax import motion
+    from stablemimic_jax.motion import library as motion
 
     arr = np.zeros((60, 36))
     arr[:, 2] = g1.STAND_HEIGHT
@@ -460,7 +460,7 @@ def test_history_2_policy_exports_checks_and_evaluates(stand, tmp_path, capfd):
     disagrees with the graph is one ``error:`` line."""
     import jax
 
-    from stablemimic_jax.obs import make_layout
+    from stablemimic_jax.envs.obs import make_layout
 
     lay = make_layout(history=2)
     params = N.make_networks("moe", gate_tau=0.8, layout=lay).init(jax.random.PRNGKey(3))

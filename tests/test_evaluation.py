@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stablemimic_jax import evaluation as ev
-from stablemimic_jax import g1
+from stablemimic_jax.evaluation import runner as ev
+from stablemimic_jax.robots import g1
 
 
 def _yaw_quat(yaw):
@@ -115,7 +115,7 @@ def test_disturbance_file_is_the_generator_output():
 @pytest.fixture(scope="module")
 def stand_ref():
     """A 3 s synthetic command: default pose standing, shoulders swinging a little."""
-    from stablemimic_jax import motion
+    from stablemimic_jax.motion import library as motion
 
     T = 90
     arr = np.zeros((T, 36))
@@ -157,10 +157,10 @@ def test_runner_observation_matches_env_functions(stand_ref):
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from stablemimic_jax import env as E
-    from stablemimic_jax import features as F
-    from stablemimic_jax import physics as P
-    from stablemimic_jax import motion
+    from stablemimic_jax.envs import env as E
+    from stablemimic_jax.envs import features as F
+    from stablemimic_jax.sim import physics as P
+    from stablemimic_jax.motion import library as motion
 
     m, ref = stand_ref
     runner = ev.Runner(ev.ZeroPolicy(), [ref])
@@ -215,8 +215,8 @@ def test_onnx_matches_jax_actor_with_clips(kind, tmp_path):
     import jax.numpy as jnp
     from brax.training.acme import running_statistics
 
-    from stablemimic_jax import export
-    from stablemimic_jax import networks as N
+    from stablemimic_jax.deploy import export
+    from stablemimic_jax.learning import networks as N
 
     tau = 0.7 if kind == "moe" else 1.0
     obs_clip, action_clip = 4.0, 2.5
@@ -342,8 +342,8 @@ def test_evaluator_does_not_import_the_trainer():
     import subprocess
     import sys
 
-    code = ("import sys, stablemimic_jax.evaluation; "
-            "print(any(m in sys.modules for m in ('stablemimic_jax.train', 'stablemimic_jax.trainer')))")
+    code = ("import sys, stablemimic_jax.evaluation.runner; "
+            "print(any(m in sys.modules for m in ('stablemimic_jax.runs.train', 'stablemimic_jax.learning.ppo')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "False"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
-TRAINER_MODULES = ("stablemimic_jax.train", "stablemimic_jax.trainer")
+TRAINER_MODULES = ("stablemimic_jax.runs.train", "stablemimic_jax.learning.ppo")
 
 
 def _run(code: str) -> subprocess.CompletedProcess:
@@ -22,8 +22,8 @@ def _run(code: str) -> subprocess.CompletedProcess:
 def test_evaluator_export_and_checkpoint_io_do_not_import_the_trainer():
     code = (
         "import sys\n"
-        "import stablemimic_jax.evaluation, stablemimic_jax.eval_pool, stablemimic_jax.export\n"
-        "import stablemimic_jax.checkpoint as C, stablemimic_jax.artifact\n"
+        "import stablemimic_jax.evaluation.runner, stablemimic_jax.evaluation.pool, stablemimic_jax.deploy.export\n"
+        "import stablemimic_jax.runs.checkpoint as C, stablemimic_jax.runs.artifact\n"
         "from stablemimic_jax.config import config_to_dict, make_config\n"
         "cfg = make_config('moe', 'smoke')\n"
         "assert C.config_from_dict(config_to_dict(cfg)) == cfg  # what reading a checkpoint's config runs\n"
@@ -35,15 +35,16 @@ def test_evaluator_export_and_checkpoint_io_do_not_import_the_trainer():
 
 
 def test_config_and_checkpoint_sources_name_no_trainer_import():
-    """No lazy ``from stablemimic_jax.train(er) import`` hides inside a function either."""
+    """No lazy ``from stablemimic_jax.runs.train import`` / ``learning.ppo`` hides inside a function either."""
     src = REPO / "src" / "stablemimic_jax"
-    for name in ("config.py", "checkpoint.py", "artifact.py", "paths.py", "export.py", "evaluation.py",
-                 "eval_protocol.py", "eval_metrics.py", "eval_policy.py", "eval_pool.py", "losses.py", "runlog.py"):
+    for name in ("config.py", "runs/checkpoint.py", "runs/artifact.py", "paths.py", "deploy/export.py",
+                 "evaluation/runner.py", "evaluation/protocol.py", "evaluation/metrics.py", "evaluation/policy.py",
+                 "evaluation/pool.py", "learning/losses.py", "runs/runlog.py"):
         text = (src / name).read_text()
         for mod in TRAINER_MODULES:
-            short = mod.rsplit(".", 1)[1]
+            pkg, short = mod.rsplit(".", 1)
             assert f"from {mod} import" not in text and f"import {mod}" not in text, (name, mod)
-            assert f"from stablemimic_jax import {short}" not in text, (name, mod)
+            assert f"from {pkg} import {short}" not in text, (name, mod)
 
 
 def test_a_config_written_before_the_split_still_loads():
@@ -52,8 +53,8 @@ def test_a_config_written_before_the_split_still_loads():
     import json
 
     from stablemimic_jax import config as C
-    from stablemimic_jax import networks as N
-    from stablemimic_jax import obs
+    from stablemimic_jax.learning import networks as N
+    from stablemimic_jax.envs import obs
 
     d = json.loads((REPO / "docs" / "gpu_h100" / "moe_4096_config.json").read_text())
     cfg = C.config_from_dict(d.get("config", d))

@@ -14,14 +14,15 @@ import numpy as np
 import optax
 import pytest
 
-from stablemimic_jax import g1, rewards as R
-from stablemimic_jax import networks as N
+from stablemimic_jax.robots import g1
+from stablemimic_jax.envs import rewards as R
+from stablemimic_jax.learning import networks as N
 from stablemimic_jax.config import RewardConfig
-from stablemimic_jax.env import RECOVERY, TERMINATION_CAUSES, TRACKING
-from stablemimic_jax.losses import PPOBatch, ppo_loss
-from stablemimic_jax.sampler import BinTable, SamplerState, update_from_rollout
+from stablemimic_jax.envs.env import RECOVERY, TERMINATION_CAUSES, TRACKING
+from stablemimic_jax.learning.losses import PPOBatch, ppo_loss
+from stablemimic_jax.envs.sampler import BinTable, SamplerState, update_from_rollout
 from stablemimic_jax.config import PPOConfig, make_config
-from stablemimic_jax.trainer import clip_each_network
+from stablemimic_jax.learning.ppo import clip_each_network
 
 
 # ------------------------------------------------------------------------------ reward table
@@ -205,7 +206,7 @@ def test_readings_are_one_set_away():
 
 
 def test_transition_samples_weigh_more_in_gate_ce():
-    from stablemimic_jax.losses import gate_cross_entropy
+    from stablemimic_jax.learning.losses import gate_cross_entropy
     logits = jnp.zeros((2, 3, 2))
     target = jnp.tile(jnp.array([1.0, 0.0]), (2, 3, 1))
     w = jnp.array([[1.0, 4.0, 1.0], [1.0, 1.0, 1.0]])
@@ -216,7 +217,7 @@ def test_transition_samples_weigh_more_in_gate_ce():
 # ------------------------------------------------------------------------------ trainer-level checks
 @pytest.fixture(scope="module")
 def small_trainer(libraries):
-    from stablemimic_jax.trainer import Trainer
+    from stablemimic_jax.learning.ppo import Trainer
     cfg = make_config("moe", "smoke", overrides=["ppo.num_envs=8", "ppo.rollout_steps=8", "ppo.minibatches=2",
                                                  "ppo.epochs=1"])
     tr = Trainer(cfg, *libraries)
@@ -236,7 +237,7 @@ def test_first_minibatch_kl_is_zero_and_grows_with_lr(small_trainer):
     tr, ts0 = small_trainer
     ts = jax.tree.map(jnp.copy, ts0)
     ts, traj = tr.rollout(ts)
-    from stablemimic_jax.losses import gae
+    from stablemimic_jax.learning.losses import gae
     p = tr.cfg.ppo
     adv, tgt = gae(traj.rewards, traj.values, traj.bootstrap_value, traj.dones * (1 - traj.truncations),
                    traj.truncations, traj.truncation_values, p.gamma, p.lam)
@@ -275,7 +276,7 @@ def test_nonfinite_update_is_skipped(small_trainer):
     """An update that turns non-finite (here an infinite entropy weight, which validation would
     refuse) is skipped: params stay as they were and the skip is reported."""
     import copy
-    from stablemimic_jax.trainer import _Compiled
+    from stablemimic_jax.learning.ppo import _Compiled
     tr, ts0 = small_trainer
     bad = copy.copy(tr)
     bad.loss_config = dataclasses.replace(tr.loss_config, entropy_coef=float("inf"))

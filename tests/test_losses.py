@@ -11,9 +11,9 @@ import optax
 import pytest
 from brax.training.acme import running_statistics
 
-from stablemimic_jax import losses as L
+from stablemimic_jax.learning import losses as L
 from stablemimic_jax.config import PPOLossConfig
-from stablemimic_jax import networks as N
+from stablemimic_jax.learning import networks as N
 
 # --------------------------------------------------------------------------------------------- GAE
 

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from stablemimic_jax import g1
+from stablemimic_jax.robots import g1
 
 PRIMITIVES = {int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_BOX)}
 

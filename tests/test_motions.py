@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from conftest import lafan_available, lafan_dir, lafan_missing_reason
-from stablemimic_jax import g1
-from stablemimic_jax.motion import SUBSETS, MotionLibrary, load_motions
-from stablemimic_jax.motion_convert import convert
-from stablemimic_jax.motion_io import (
+from stablemimic_jax.robots import g1
+from stablemimic_jax.motion.library import SUBSETS, MotionLibrary, load_motions
+from stablemimic_jax.motion.convert import convert
+from stablemimic_jax.motion.io import (
     MOTION_ARRAYS, MotionFormatError, load_csv, load_npz, model_body_names, save_library_npz, save_npz,
 )
 

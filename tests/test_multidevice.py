@@ -17,7 +17,7 @@ SCRIPT = r"""
 import jax, numpy as np
 assert len(jax.devices()) == 2, jax.devices()
 from stablemimic_jax.config import make_config
-from stablemimic_jax.trainer import Trainer
+from stablemimic_jax.learning.ppo import Trainer
 
 def one_update(devices):
     cfg = make_config("moe", "smoke", devices=devices, clip_frames=60,

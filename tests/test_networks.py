@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from brax.training.acme import running_statistics
 
-from stablemimic_jax import networks as N
+from stablemimic_jax.learning import networks as N
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +34,9 @@ def test_layout_constants() -> None:
 
 
 def test_obs_layout_sizes_against_the_paper() -> None:
-    from stablemimic_jax import env as E
-    from stablemimic_jax import export, obs
+    from stablemimic_jax.envs import env as E
+    from stablemimic_jax.deploy import export
+    from stablemimic_jax.envs import obs
 
     lay = obs.make_layout()
     assert (lay.actor_size, lay.gate_size, lay.critic_size) == (884, 372, 1428)
@@ -56,7 +57,7 @@ def test_obs_layout_sizes_against_the_paper() -> None:
 
 @pytest.mark.parametrize("history", [2, 6])
 def test_other_history_lengths_build_consistent_networks(history) -> None:
-    from stablemimic_jax import obs
+    from stablemimic_jax.envs import obs
 
     lay = obs.make_layout(history=history)
     assert lay.actor_size == history * 221 and lay.gate_size == history * 93

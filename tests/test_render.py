@@ -13,8 +13,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from stablemimic_jax import render as R  # noqa: E402
-from stablemimic_jax import render_rollout as RR  # noqa: E402
+from stablemimic_jax.viz import render as R  # noqa: E402
+from stablemimic_jax.viz import rollouts as RR  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 GETUP = REPO / "motions" / "getup_prone.csv"

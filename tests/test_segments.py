@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stablemimic_jax import g1
-from stablemimic_jax import getup_segments as S
-from stablemimic_jax import motion as M
-from stablemimic_jax import motion_io as MIO
+from stablemimic_jax.robots import g1
+from stablemimic_jax.motion import getup_segments as S
+from stablemimic_jax.motion import library as M
+from stablemimic_jax.motion import io as MIO
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 50.0
@@ -284,7 +284,7 @@ def test_library_of_segments_ends_each_clip_at_the_segment_end(real, tmp_path):
 def test_env_samples_recovery_frames_inside_segments_and_targets_their_end(real):
     """G1Env (not compiled): the get-up bins lie inside one segment each, and the terminal
     reference of a clip (`_get_ref(clip, length - 1)`, as in `step`) is the segment's end frame."""
-    from stablemimic_jax.env import G1Env
+    from stablemimic_jax.envs.env import G1Env
 
     m, segs = real["fallAndGetUp1_subject1"]
     motions, _ = S.segment_getups([m])
@@ -305,7 +305,7 @@ def test_env_samples_recovery_frames_inside_segments_and_targets_their_end(real)
 
 def test_trainer_load_libraries_segments_getups_by_default(lafan):
     from stablemimic_jax import config as T
-    from stablemimic_jax.trainer import load_libraries
+    from stablemimic_jax.learning.ppo import load_libraries
 
     clip = str(lafan / "fallAndGetUp1_subject1.csv")
     dance = str(REPO / "motions" / "dance_default.csv")

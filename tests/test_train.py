@@ -30,16 +30,16 @@ if str(REPO) not in sys.path:  # `experiments` is a top-level folder of the repo
     sys.path.insert(0, str(REPO))
 
 from experiments import train as cli  # noqa: E402
-from stablemimic_jax import artifact as A  # noqa: E402
-from stablemimic_jax import checkpoint as C  # noqa: E402
+from stablemimic_jax.runs import artifact as A  # noqa: E402
+from stablemimic_jax.runs import checkpoint as C  # noqa: E402
 from stablemimic_jax import config as Cfg  # noqa: E402
-from stablemimic_jax import networks as N  # noqa: E402
+from stablemimic_jax.learning import networks as N  # noqa: E402
 from stablemimic_jax import paths as P  # noqa: E402
-from stablemimic_jax import rewards as R  # noqa: E402
-from stablemimic_jax import runctl as RC  # noqa: E402
-from stablemimic_jax import runlog as RL  # noqa: E402
-from stablemimic_jax import train as T  # noqa: E402
-from stablemimic_jax import trainer as TR  # noqa: E402
+from stablemimic_jax.envs import rewards as R  # noqa: E402
+from stablemimic_jax.runs import runctl as RC  # noqa: E402
+from stablemimic_jax.runs import runlog as RL  # noqa: E402
+from stablemimic_jax.runs import train as T  # noqa: E402
+from stablemimic_jax.learning import ppo as TR  # noqa: E402
 
 LAFAN = REPO.parent / "shared" / "data" / "lafan1_g1"
 
@@ -325,7 +325,7 @@ def test_nonfinite_guard_counts_in_a_row(capsys):
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_stop_signals_first_requests_a_stop_second_kills(sig):
     code = (f"import os, signal, time\n"
-            f"from stablemimic_jax.runctl import Interrupted, StopSignals\n"
+            f"from stablemimic_jax.runs.runctl import Interrupted, StopSignals\n"
             f"with StopSignals() as s:\n"
             f"    os.kill(os.getpid(), signal.{sig}); time.sleep(0.3)\n"
             f"    print('requested', s.signum, Interrupted(s.signum, 1).exit_code, flush=True)\n"
@@ -341,7 +341,7 @@ def test_stop_signals_first_requests_a_stop_second_kills(sig):
 
 def _fake_state(big: int = 300_000):
     """A TrainingState of plain arrays (no env), one leaf larger than a small test part."""
-    from stablemimic_jax.sampler import SamplerState
+    from stablemimic_jax.envs.sampler import SamplerState
     r = np.random.default_rng(0)
     return TR.TrainingState(
         params={"a": jnp.asarray(r.normal(size=(big,)), jnp.float32), "b": jnp.asarray(r.normal(size=(3, 5)), jnp.float32)},
@@ -696,8 +696,8 @@ def test_published_policy_folder(tiny, tmp_path):
     ONNX the evaluator finds in the folder is the artifact's actor, and the folder resumes."""
     pytest.importorskip("onnxruntime")
     from experiments import publish_policy
-    from stablemimic_jax import evaluation as ev
-    from stablemimic_jax.checkpoint import resume_source
+    from stablemimic_jax.evaluation import runner as ev
+    from stablemimic_jax.runs.checkpoint import resume_source
 
     cfg, tr = tiny
     run = tmp_path / "run"

@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parents[1]
 
 # Actuation constants live in one place, the package's G1 constants module.
 sys.path.insert(0, str(HERE.parents[1] / "src"))
-from stablemimic_jax.g1 import ARMATURE, DAMPING_RATIO as ZETA, EFFORT, NATURAL_FREQ as W, motor_class  # noqa: E402
+from stablemimic_jax.robots.g1 import ARMATURE, DAMPING_RATIO as ZETA, EFFORT, NATURAL_FREQ as W, motor_class  # noqa: E402
 
 # (armature, effort limit) per motor class; waist pitch/roll and ankles: 2 x 5020 linkage.
 MOTOR = {k: (ARMATURE[k], EFFORT[k]) for k in ARMATURE}

@@ -28,15 +28,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from stablemimic_jax import g1
-from stablemimic_jax.motion_io import (BODY_WIDTH, MOTION_ARRAYS, PathLike, open_npz, split_library,
+from stablemimic_jax.robots import g1
+from stablemimic_jax.motion.io import (BODY_WIDTH, MOTION_ARRAYS, PathLike, open_npz, split_library,
                                        validate_motion, find_csvs, model_body_names)
-from stablemimic_jax.robot import RobotSpec
+from stablemimic_jax.robots.spec import RobotSpec
 
 # The motion API's most used names, re-exported from where they live (callers use ``motion.X``).
-from stablemimic_jax.getup_segments import segment_getups  # noqa: F401
-from stablemimic_jax.motion_convert import convert
-from stablemimic_jax.motion_io import Motion, MotionFormatError, load_csv
+from stablemimic_jax.motion.getup_segments import segment_getups  # noqa: F401
+from stablemimic_jax.motion.convert import convert
+from stablemimic_jax.motion.io import Motion, MotionFormatError, load_csv
 
 SUBSETS: dict[str, tuple[str, ...]] = {
     "dance": (

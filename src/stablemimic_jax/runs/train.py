@@ -1,9 +1,9 @@
 """The host loop of a StableMimic PPO run: ``train(cfg, out_dir, resume=None)``.
 
-The learner (state, rollout, update) is ``stablemimic_jax.trainer.Trainer``; the config
-``stablemimic_jax.config``; the files ``stablemimic_jax.checkpoint`` and
-``stablemimic_jax.artifact``; the log ``stablemimic_jax.runlog``; signals and the non-finite
-guard ``stablemimic_jax.runctl``.
+The learner (state, rollout, update) is ``stablemimic_jax.learning.ppo.Trainer``; the config
+``stablemimic_jax.config``; the files ``stablemimic_jax.runs.checkpoint`` and
+``stablemimic_jax.runs.artifact``; the log ``stablemimic_jax.runs.runlog``; signals and the non-finite
+guard ``stablemimic_jax.runs.runctl``.
 
 ``train`` times rollout and update separately (block_until_ready), logs a plain text progress
 line, TensorBoard scalars (tensorboardX) and ``metrics.csv``, and writes orbax checkpoints
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import jax
 
-from stablemimic_jax.artifact import find_artifact, restore_artifact, save_artifact
-from stablemimic_jax.checkpoint import (
+from stablemimic_jax.runs.artifact import find_artifact, restore_artifact, save_artifact
+from stablemimic_jax.runs.checkpoint import (
     CheckpointError,
     StructureError,
     atomic_write_text,
@@ -41,9 +41,9 @@ from stablemimic_jax.checkpoint import (
     save_checkpoint,
 )
 from stablemimic_jax.config import TrainConfig, config_to_dict, validate_config
-from stablemimic_jax.runctl import GUARD_METRIC, Interrupted, NonfiniteGuard, StopSignals, TrainingError
-from stablemimic_jax.runlog import RunLogger
-from stablemimic_jax.trainer import Trainer, TrainingState
+from stablemimic_jax.runs.runctl import GUARD_METRIC, Interrupted, NonfiniteGuard, StopSignals, TrainingError
+from stablemimic_jax.runs.runlog import RunLogger
+from stablemimic_jax.learning.ppo import Trainer, TrainingState
 
 
 class ResumeError(ValueError):
@@ -75,7 +75,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
     ``resume``: a run folder (its newest readable complete checkpoint; an unreadable one is
     reported and the previous one used), a checkpoint dir, or a resume artifact (the folder, or a
     folder holding ``artifact/`` and no ``checkpoints/``; env states re-reset, see
-    ``stablemimic_jax.artifact``). ``metrics.csv`` / TensorBoard are cut back to the restored
+    ``stablemimic_jax.runs.artifact``). ``metrics.csv`` / TensorBoard are cut back to the restored
     iteration. ``max_minutes``: stop after the iteration that passes this wall time (from the
     start of the call) with a checkpoint, so long runs go in chunks.
 

@@ -11,9 +11,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from stablemimic_jax.eval_policy import load_policy, policy_layout
-from stablemimic_jax.eval_protocol import Reference, read_references, save_references
-from stablemimic_jax.evaluation import Runner, mujoco_log_to
+from stablemimic_jax.evaluation.policy import load_policy, policy_layout
+from stablemimic_jax.evaluation.protocol import Reference, read_references, save_references
+from stablemimic_jax.evaluation.runner import Runner, mujoco_log_to
 
 _WORKER: dict[str, Any] = {}
 

@@ -24,7 +24,7 @@ stored rng (the stored rng itself is kept, so the rollout keys after a resume ar
 resume from the full checkpoint). Everything else is restored exactly; the next update differs
 from the full checkpoint's only through those fresh episodes.
 
-Like a checkpoint (:mod:`stablemimic_jax.checkpoint`, whose errors, atomic writes and finiteness
+Like a checkpoint (:mod:`stablemimic_jax.runs.checkpoint`, whose errors, atomic writes and finiteness
 check it uses), it is never written with a non-finite params / optimizer / normalizer / sampler
 value (``NonFiniteStateError``).
 """
@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stablemimic_jax.checkpoint import (
+from stablemimic_jax.runs.checkpoint import (
     CheckpointError,
     StructureError,
     atomic_write_text,

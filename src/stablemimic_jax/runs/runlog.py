@@ -16,9 +16,9 @@ import secrets
 import sys
 from pathlib import Path
 
-from stablemimic_jax.checkpoint import atomic_write_text
-from stablemimic_jax.rewards import REGIME_NAMES
-from stablemimic_jax.runctl import NonfiniteGuard
+from stablemimic_jax.runs.checkpoint import atomic_write_text
+from stablemimic_jax.envs.rewards import REGIME_NAMES
+from stablemimic_jax.runs.runctl import NonfiniteGuard
 
 
 class RunLogger:

@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stablemimic_jax import networks as N
-from stablemimic_jax.eval_protocol import ROBOT
-from stablemimic_jax.export import (ACTION_CLIP, OBS_CLIP, PolicyFileError, actor_params_of, deploy_clips,
+from stablemimic_jax.learning import networks as N
+from stablemimic_jax.evaluation.protocol import ROBOT
+from stablemimic_jax.deploy.export import (ACTION_CLIP, OBS_CLIP, PolicyFileError, actor_params_of, deploy_clips,
                                     deploy_layout, inspect_onnx, kind_of, normalizer_mean_std)
-from stablemimic_jax.obs import LAYOUT, ObsLayout
+from stablemimic_jax.envs.obs import LAYOUT, ObsLayout
 
 
 class OnnxPolicy:
@@ -154,7 +154,7 @@ def load_policy(path: str | os.PathLike):
     test spec (see :func:`resolve_policy`).
 
     * ``*.onnx`` -> :class:`OnnxPolicy` (checked; the graph as it is);
-    * a run dir or checkpoint -> ``stablemimic_jax.checkpoint.load_checkpoint_params(path)``
+    * a run dir or checkpoint -> ``stablemimic_jax.runs.checkpoint.load_checkpoint_params(path)``
       (``(kind, params, normalizer_params[, gate_tau])``) -> :class:`JaxPolicy` with the clips of
       the checkpoint's config (``export.deploy_clips``: ``ppo.obs_clip``, ``env.action_clip``,
       defaults 10 / 5 for configs without them);
@@ -169,14 +169,14 @@ def load_policy(path: str | os.PathLike):
         if spec == "zero":
             return ZeroPolicy()
         kind, _, seed = spec[len("random-"):].partition(":")
-        from stablemimic_jax.export import random_policy
+        from stablemimic_jax.deploy.export import random_policy
 
         params, norm = random_policy(kind, int(seed or 0))
         return JaxPolicy(kind, params, norm, name=spec)
     p = Path(spec)
     if form == "onnx":
         return OnnxPolicy(p)
-    from stablemimic_jax.checkpoint import load_checkpoint_params, resume_config  # checkpoint I/O, not the trainer
+    from stablemimic_jax.runs.checkpoint import load_checkpoint_params, resume_config  # checkpoint I/O, not the trainer
 
     out = load_checkpoint_params(p)
     kind, params, norm = out[:3]

@@ -9,8 +9,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from stablemimic_jax import g1
-from stablemimic_jax.motion_io import CSV_FPS, MOTION_FPS, Motion, check_frames, model_info
+from stablemimic_jax.robots import g1
+from stablemimic_jax.motion.io import CSV_FPS, MOTION_FPS, Motion, check_frames, model_info
 
 
 # ----------------------------------------------------------------------------- quaternions (numpy, w x y z)

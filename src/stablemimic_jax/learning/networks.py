@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.training.acme import running_statistics
 
-from stablemimic_jax.obs import LAYOUT, ObsLayout
+from stablemimic_jax.envs.obs import LAYOUT, ObsLayout
 
 Params = Mapping[str, Any]
 NormalizerParams = dict[str, running_statistics.RunningStatisticsState]

@@ -39,19 +39,19 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from stablemimic_jax import g1
+from stablemimic_jax.robots import g1
 from stablemimic_jax import math as M
-from stablemimic_jax import obs as O
-from stablemimic_jax import physics as P
-from stablemimic_jax import rewards as R
+from stablemimic_jax.envs import obs as O
+from stablemimic_jax.sim import physics as P
+from stablemimic_jax.envs import rewards as R
 from stablemimic_jax.config import EnvConfig
-from stablemimic_jax.features import (command_features, critic_body_features, lowest_geom_z, proprio_features,
+from stablemimic_jax.envs.features import (command_features, critic_body_features, lowest_geom_z, proprio_features,
                                       robot_geom_extent, robot_view)
-from stablemimic_jax.kernels import KERNEL_TERMS, pose_similarity, relative_ref_positions, tracking_kernel
-from stablemimic_jax.motion import MotionLibrary, ReferenceFrame
-from stablemimic_jax.randomization import Randomization, perturbed_qpos_qvel, randomized_model, sample_randomization
-from stablemimic_jax.robot import RobotSpec
-from stablemimic_jax.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
+from stablemimic_jax.envs.kernels import KERNEL_TERMS, pose_similarity, relative_ref_positions, tracking_kernel
+from stablemimic_jax.motion.library import MotionLibrary, ReferenceFrame
+from stablemimic_jax.envs.randomization import Randomization, perturbed_qpos_qvel, randomized_model, sample_randomization
+from stablemimic_jax.robots.spec import RobotSpec
+from stablemimic_jax.envs.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
 
 TRACKING, RECOVERY, TRANSITION = R.TRACKING, R.RECOVERY, R.TRANSITION
 REGIME_NAMES = R.REGIME_NAMES

@@ -1,6 +1,6 @@
 """Checkpoints of a training run, their healing, and what a run path points at.
 
-Two on-disk forms of a ``TrainingState`` (``stablemimic_jax.trainer``):
+Two on-disk forms of a ``TrainingState`` (``stablemimic_jax.learning.ppo``):
 
 * **checkpoints** ``<run>/checkpoints/ckpt_<iteration>/`` (orbax, its own tmp dir + rename) with a
   JSON sidecar ``ckpt_<iteration>.json`` written atomically after the orbax directory is final. A
@@ -9,7 +9,7 @@ Two on-disk forms of a ``TrainingState`` (``stablemimic_jax.trainer``):
   a resume from it continues bit-exactly.
 
 * **the resume artifact** ``<run>/artifact/`` (manifest + npz parts, everything except the env
-  states): :mod:`stablemimic_jax.artifact`, which builds on this module's errors, file helpers and
+  states): :mod:`stablemimic_jax.runs.artifact`, which builds on this module's errors, file helpers and
   finiteness check.
 
 Neither form is ever written with a non-finite params / optimizer / normalizer / sampler value
@@ -333,8 +333,8 @@ def deployable_from_lookup(cfg, lookup: Callable[[str], Any], where: Path):
 
 
 def _deployable_shapes(cfg) -> dict:
-    from stablemimic_jax import networks as N
-    from stablemimic_jax import obs as O
+    from stablemimic_jax.learning import networks as N
+    from stablemimic_jax.envs import obs as O
 
     layout = O.make_layout(history=cfg.env.history)
     nets = N.make_networks(cfg.actor, gate_tau=cfg.ppo.gate_tau, init_std=cfg.ppo.init_std, layout=layout)
@@ -348,7 +348,7 @@ def load_checkpoint_params(path: str | os.PathLike):
     normalizer params, gate tau)``. ``path``: a checkpoint dir, a run folder (its newest readable
     checkpoint, healing as ``restore_checkpoint``), or a resume artifact / a folder holding one
     (used when there is no ``checkpoints/``). Used by export and evaluation."""
-    from stablemimic_jax import artifact as A
+    from stablemimic_jax.runs import artifact as A
 
     p = Path(path)
     if not (CKPT_RE.match(p.name) and p.is_dir()) and not complete_checkpoints(p):
@@ -370,7 +370,7 @@ def resume_source(path: str | os.PathLike) -> ResumeSource:
     """What ``--resume PATH`` continues from: a checkpoint dir, a run folder with complete
     checkpoints, else an artifact folder or a folder holding ``artifact/`` (e.g. a shipped policy
     folder without ``checkpoints/``). FileNotFoundError when it is none of these."""
-    from stablemimic_jax import artifact as A
+    from stablemimic_jax.runs import artifact as A
 
     p = Path(path)
     if not p.exists():
@@ -390,7 +390,7 @@ def resume_source(path: str | os.PathLike) -> ResumeSource:
 
 
 def resume_config(path: str | os.PathLike):
-    from stablemimic_jax.artifact import artifact_config
+    from stablemimic_jax.runs.artifact import artifact_config
 
     src = resume_source(path)
     return checkpoint_config(src.path) if src.kind == "checkpoint" else artifact_config(src.path)
@@ -399,7 +399,7 @@ def resume_config(path: str | os.PathLike):
 def run_folder_of(path: str | os.PathLike) -> Path:
     """The run folder a resume of ``path`` writes into by default: the folder above
     ``checkpoints/ckpt_<it>`` or above an ``artifact/``, else ``path`` itself."""
-    from stablemimic_jax.artifact import MANIFEST
+    from stablemimic_jax.runs.artifact import MANIFEST
 
     r = Path(path).resolve()
     if CKPT_RE.match(r.name):

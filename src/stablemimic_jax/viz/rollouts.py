@@ -1,10 +1,10 @@
 """Closed-loop push rollouts: record one, render it with the reference ghost, plot its reward terms.
 
-Built on :mod:`stablemimic_jax.render` (renderer, overlay, output; importing it first sets the
+Built on :mod:`stablemimic_jax.viz.render` (renderer, overlay, output; importing it first sets the
 headless ``MUJOCO_GL`` backend, see there); ``experiments/render.py`` is the CLI.
 
 * **closed-loop rollout** (:func:`push_rollout` + :func:`render_rollout`): the evaluator's
-  plain-MuJoCo :class:`~stablemimic_jax.evaluation.Runner` (deterministic policy, live command,
+  plain-MuJoCo :class:`~stablemimic_jax.evaluation.runner.Runner` (deterministic policy, live command,
   optional ``xfrc_applied`` push on the torso), recorded as a :class:`Rollout`, then rendered with
   the command reference as a translucent green **ghost** and a text overlay: time, the push, the
   robot's state and the two gate weights (MoE policies).
@@ -29,7 +29,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from stablemimic_jax.render import (  # first: sets MUJOCO_GL before mujoco is imported
+from stablemimic_jax.viz.render import (  # first: sets MUJOCO_GL before mujoco is imported
     ROBOT,
     SceneRenderer,
     annotate,
@@ -40,11 +40,11 @@ from stablemimic_jax.render import (  # first: sets MUJOCO_GL before mujoco is i
     write_video,
 )
 
-import mujoco  # noqa: E402  (after stablemimic_jax.render)
+import mujoco  # noqa: E402  (after stablemimic_jax.viz.render)
 import numpy as np  # noqa: E402
 
-from stablemimic_jax import physics as P  # noqa: E402
-from stablemimic_jax.robot import RobotSpec  # noqa: E402
+from stablemimic_jax.sim import physics as P  # noqa: E402
+from stablemimic_jax.robots.spec import RobotSpec  # noqa: E402
 
 DT = ROBOT.control_dt
 STATE_NAMES = ("tracking", "fallen", "recovering", "recovered")
@@ -58,7 +58,7 @@ def parse_push(spec: str | None) -> tuple[tuple[float, float], float, str] | Non
     (``evaluation.DIRECTIONS``: +x forward, +y left)."""
     if spec is None or str(spec).lower() in ("", "none"):
         return None
-    from stablemimic_jax.eval_protocol import DIRECTIONS
+    from stablemimic_jax.evaluation.protocol import DIRECTIONS
 
     d, sep, n = str(spec).partition(":")
     if not sep or d not in DIRECTIONS:
@@ -123,7 +123,7 @@ def push_rollout(policy: Any = "random-moe", command: str | os.PathLike | Mappin
 
     A diverged closed loop (``evaluation.Runner.rollout``) stops early: the Rollout then has
     fewer frames than asked and ``divergence`` says where and why."""
-    from stablemimic_jax import evaluation as ev
+    from stablemimic_jax.evaluation import runner as ev
 
     pol = ev.load_policy(policy) if isinstance(policy, (str, os.PathLike)) else policy
     if command is None:
@@ -266,10 +266,10 @@ def kernel_terms(ro: Rollout, kernel=None, robot: RobotSpec = ROBOT) -> dict[str
     import jax
     import jax.numpy as jnp
 
-    from stablemimic_jax import features as F
-    from stablemimic_jax import kernels as K
+    from stablemimic_jax.envs import features as F
+    from stablemimic_jax.envs import kernels as K
     from stablemimic_jax.config import EnvConfig
-    from stablemimic_jax.eval_protocol import Reference
+    from stablemimic_jax.evaluation.protocol import Reference
 
     if ro.motion is None:
         raise ValueError("kernel_terms needs the command motion dict (Rollout.motion)")
@@ -324,7 +324,7 @@ def plot_rollout(ro: Rollout, kernel: Mapping[str, np.ndarray] | None = None,
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stablemimic_jax.eval_protocol import FALL_HEIGHT
+    from stablemimic_jax.evaluation.protocol import FALL_HEIGHT
 
     has_gate = bool(np.any(np.isfinite(ro.gate)))
     n = 1 + has_gate + (kernel is not None)
@@ -350,7 +350,7 @@ def plot_rollout(ro: Rollout, kernel: Mapping[str, np.ndarray] | None = None,
         ax.set_ylabel("gate weight")
         ax.legend(loc="upper right", fontsize=7, ncol=2)
     if kernel is not None:
-        from stablemimic_jax.kernels import KERNEL_TERMS
+        from stablemimic_jax.envs.kernels import KERNEL_TERMS
 
         ax = axes[i]
         for name in KERNEL_TERMS:

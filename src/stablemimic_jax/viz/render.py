@@ -1,7 +1,7 @@
 """Seeing it: the offscreen renderer, overlays, png/video/strip output, kinematic motion replay.
 
 What it draws (``experiments/render.py`` is the CLI; closed-loop rollouts, their push and their
-reward-term plots are :mod:`stablemimic_jax.render_rollout`, built on this module):
+reward-term plots are :mod:`stablemimic_jax.viz.rollouts`, built on this module):
 
 * **kinematic replay** of a motion clip (:func:`render_motion`): the clip's root pose and joint
   angles written into ``qpos`` frame by frame (no physics), 50 fps after ``motion.load_motions``;
@@ -52,8 +52,8 @@ from typing import Any  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from stablemimic_jax import g1  # noqa: E402
-from stablemimic_jax.robot import RobotSpec  # noqa: E402
+from stablemimic_jax.robots import g1  # noqa: E402
+from stablemimic_jax.robots.spec import RobotSpec  # noqa: E402
 
 ROBOT = g1.SPEC  # the robot drawn by default (functions take another)
 GHOST_RGBA = (0.30, 0.90, 0.45, 0.35)
@@ -304,7 +304,7 @@ def qpos_from_csv(frames: np.ndarray) -> np.ndarray:
 
 def qpos_from_reference(ref, frames: np.ndarray) -> np.ndarray:
     """(len(frames), nq) qpos of an ``evaluation.Reference`` at the given frames."""
-    from stablemimic_jax.eval_protocol import ROOT
+    from stablemimic_jax.evaluation.protocol import ROOT
 
     q = ref.key_quat[frames, ROOT].astype(np.float64)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
@@ -334,7 +334,7 @@ def qpos_strip(path: str | os.PathLike | None, clips: Sequence[np.ndarray], n: i
 # ====================================================================== motion replay
 def load_motion(path: str | os.PathLike, clip: str | int | None = None) -> dict:
     """One 50 fps motion dict from a CSV / npz / directory (``clip``: name or index, default 0)."""
-    from stablemimic_jax import motion
+    from stablemimic_jax.motion import library as motion
 
     ms = motion.load_motions(path)
     if clip is None:

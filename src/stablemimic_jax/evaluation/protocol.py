@@ -31,11 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from stablemimic_jax import g1
+from stablemimic_jax.robots import g1
 from stablemimic_jax import paths
 from stablemimic_jax.config import ResetConfig
-from stablemimic_jax.motion import ReferenceFrame
-from stablemimic_jax.robot import RobotSpec
+from stablemimic_jax.motion.library import ReferenceFrame
+from stablemimic_jax.robots.spec import RobotSpec
 
 REPO = paths.REPO_ROOT
 DEFAULT_MOTIONS = Path(paths.DEFAULT_MOTIONS[0])
@@ -123,7 +123,7 @@ def resolve_motion_paths(motions: Sequence[str] | str | None) -> list[str]:
     """``None`` -> the embedded default dance; ``"dance"``/``"getup"`` -> that LAFAN1 subset of
     ``../shared/data/lafan1_g1`` (or ``$STABLEMIMIC_LAFAN_DIR``); anything else is passed to
     ``motion.load_motions``."""
-    from stablemimic_jax import motion
+    from stablemimic_jax.motion import library as motion
 
     if motions is None:
         motions = [str(DEFAULT_MOTIONS)]
@@ -140,7 +140,7 @@ def resolve_motion_paths(motions: Sequence[str] | str | None) -> list[str]:
 
 
 def load_references(motions: Sequence[str] | str | None = None) -> list[Reference]:
-    from stablemimic_jax import motion
+    from stablemimic_jax.motion import library as motion
 
     return [Reference.from_motion(m) for m in motion.load_motions(resolve_motion_paths(motions))]
 
@@ -168,7 +168,7 @@ def make_disturbances(seed: int = DISTURBANCE_SEED, clips: Sequence[str] | None 
     [525 + 2 j, 527 + 2 j) N are visited in a random order with one uniform draw inside each, so
     every prefix of the list is roughly balanced in direction and magnitude (``--trials N``).
     """
-    from stablemimic_jax import motion
+    from stablemimic_jax.motion import library as motion
 
     clips = tuple(clips or motion.SUBSETS["dance"])
     rng = np.random.default_rng(seed)
@@ -192,7 +192,7 @@ def make_disturbances(seed: int = DISTURBANCE_SEED, clips: Sequence[str] | None 
     return {
         "version": 1,
         "seed": seed,
-        "generator": "stablemimic_jax.evaluation.make_disturbances(seed)",
+        "generator": "stablemimic_jax.evaluation.runner.make_disturbances(seed)",
         "body": ROBOT.anchor_body,
         "duration_s": PUSH_DURATION_S,
         "onset_s_after_start": PUSH_ONSET_S,

@@ -60,22 +60,22 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from stablemimic_jax import features as F
-from stablemimic_jax import physics as P
-from stablemimic_jax.eval_metrics import heading_yaw, analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
-from stablemimic_jax.eval_protocol import (DIVERGE_DISTANCE_M, DIVERGE_JOINT_RAD, DIVERGE_QACC, DT, FLOOR_MARGIN,
+from stablemimic_jax.envs import features as F
+from stablemimic_jax.sim import physics as P
+from stablemimic_jax.evaluation.metrics import heading_yaw, analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
+from stablemimic_jax.evaluation.protocol import (DIVERGE_DISTANCE_M, DIVERGE_JOINT_RAD, DIVERGE_QACC, DT, FLOOR_MARGIN,
                                            HORIZON_S, MUJOCO_BAD_WARNINGS, PUSH_DURATION_S, PUSH_ONSET_S, ROBOT, ROOT,
                                            Reference)
-from stablemimic_jax.obs import ObsLayout, make_layout
-from stablemimic_jax.robot import RobotSpec
+from stablemimic_jax.envs.obs import ObsLayout, make_layout
+from stablemimic_jax.robots.spec import RobotSpec
 
 # The evaluator's public API, re-exported from where it lives (callers use ``ev.X``).
-from stablemimic_jax.eval_metrics import (PAPER_METHODS, PAPER_ROWS, PAPER_SOURCE, WINDOW_METRICS,  # noqa: F401
+from stablemimic_jax.evaluation.metrics import (PAPER_METHODS, PAPER_ROWS, PAPER_SOURCE, WINDOW_METRICS,  # noqa: F401
                                           accel_error, aggregate_recovery, mjae, mjave, mpbpe, paper_label,
                                           pelvis_relative, pooled_window_metrics, window_metrics)
-from stablemimic_jax.eval_policy import (JaxPolicy, OnnxPolicy, ZeroPolicy, describe_policy, load_policy,  # noqa: F401
+from stablemimic_jax.evaluation.policy import (JaxPolicy, OnnxPolicy, ZeroPolicy, describe_policy, load_policy,  # noqa: F401
                                          policy_layout, resolve_policy)
-from stablemimic_jax.eval_protocol import (DEFAULT_MOTIONS, DIRECTIONS, DISTURBANCES_FILE, FALL_HEIGHT,  # noqa: F401
+from stablemimic_jax.evaluation.protocol import (DEFAULT_MOTIONS, DIRECTIONS, DISTURBANCES_FILE, FALL_HEIGHT,  # noqa: F401
                                            FALL_TILT_DEG, FORCE_RANGE, INIT_SECONDS, LIMBS, MAX_START_FRAME,
                                            N_SUBSTEPS, POST_FALL_S, RECOVER_HEIGHT_FRACTION, RECOVER_MPBPE_MM,
                                            RECOVER_WINDOW_S, SIM_DT, WINDOW_STEPS, load_disturbances,

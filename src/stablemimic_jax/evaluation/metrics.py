@@ -51,12 +51,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stablemimic_jax.eval_protocol import (DT, FALL_HEIGHT, FALL_TILT_DEG, INIT_SECONDS, LIMBS,
+from stablemimic_jax.evaluation.protocol import (DT, FALL_HEIGHT, FALL_TILT_DEG, INIT_SECONDS, LIMBS,
                                            RECOVER_HEIGHT_FRACTION, RECOVER_MPBPE_MM, RECOVER_WINDOW_S, ROOT,
                                            SIM_DT, WINDOW_STEPS, Reference)
 
 if TYPE_CHECKING:
-    from stablemimic_jax.evaluation import Push
+    from stablemimic_jax.evaluation.runner import Push
 
 
 # ---------------------------------------------------------------------- the paper's numbers

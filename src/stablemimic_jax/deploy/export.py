@@ -42,10 +42,10 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from stablemimic_jax import g1
-from stablemimic_jax import networks as N
-from stablemimic_jax.obs import LAYOUT, ObsLayout, make_layout
-from stablemimic_jax.robot import RobotSpec
+from stablemimic_jax.robots import g1
+from stablemimic_jax.learning import networks as N
+from stablemimic_jax.envs.obs import LAYOUT, ObsLayout, make_layout
+from stablemimic_jax.robots.spec import RobotSpec
 
 OPSET = 17
 IR_VERSION = 8

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from stablemimic_jax.config import PPOLossConfig
-from stablemimic_jax.networks import (GATE_MOTION, GATE_RECOVERY, Networks, NormalizerParams, entropy,
+from stablemimic_jax.learning.networks import (GATE_MOTION, GATE_RECOVERY, Networks, NormalizerParams, entropy,
                                       kl_diag_gaussian, log_prob, normalize)
 
 

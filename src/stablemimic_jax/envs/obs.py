@@ -19,8 +19,8 @@ from functools import cached_property
 
 import numpy as np
 
-from stablemimic_jax.rewards import REGIME_NAMES
-from stablemimic_jax.robot import RobotSpec
+from stablemimic_jax.envs.rewards import REGIME_NAMES
+from stablemimic_jax.robots.spec import RobotSpec
 
 GROUP_NOTES = {
     "command": "the live command (reference) in the robot's frame",
@@ -204,7 +204,7 @@ def _reference_blocks(prefix: str, group: str, j: int, actor: bool, ori_noise: s
 def make_layout(robot: RobotSpec | None = None, history: int = 4) -> ObsLayout:
     """The StableMimic observation table for ``robot`` (default the G1) and a history length."""
     if robot is None:
-        from stablemimic_jax import g1
+        from stablemimic_jax.robots import g1
 
         robot = g1.SPEC
     j, k, g = robot.num_joints, robot.num_key_bodies, robot.num_collision_geoms

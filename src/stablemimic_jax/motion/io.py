@@ -40,8 +40,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from stablemimic_jax import g1
-from stablemimic_jax.robot import RobotSpec
+from stablemimic_jax.robots import g1
+from stablemimic_jax.robots.spec import RobotSpec
 
 PathLike = str | os.PathLike[str]
 Motion = dict[str, Any]

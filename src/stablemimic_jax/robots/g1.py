@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from stablemimic_jax.paths import default_robot_dir
-from stablemimic_jax.robot import RobotSpec
+from stablemimic_jax.robots.spec import RobotSpec
 
 
 def robot_dir() -> Path:

@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from stablemimic_jax import g1
-from stablemimic_jax.motion_io import MOTION_ARRAYS, Motion, MotionFormatError, validate_motion
+from stablemimic_jax.robots import g1
+from stablemimic_jax.motion.io import MOTION_ARRAYS, Motion, MotionFormatError, validate_motion
 
 # The segmentation rule (module docstring), one constant per number.
 SEGMENT_DOWN_HEIGHT = 0.45       # m: pelvis below this -> a "down" (fallen) frame

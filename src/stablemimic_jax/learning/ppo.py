@@ -30,7 +30,7 @@ Python API:
   ts, metrics = trainer.update(ts, traj)
   ts, metrics = trainer.train_step(ts)  # the fused single jit
 
-The host loop with logging and checkpoints is ``stablemimic_jax.train.train``.
+The host loop with logging and checkpoints is ``stablemimic_jax.runs.train.train``.
 """
 
 from __future__ import annotations
@@ -48,15 +48,15 @@ import optax
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from stablemimic_jax import g1
-from stablemimic_jax import networks as N
-from stablemimic_jax.checkpoint import STEP_BASE, all_finite, env_steps_of, restore_checkpoint, strong_types
+from stablemimic_jax.robots import g1
+from stablemimic_jax.learning import networks as N
+from stablemimic_jax.runs.checkpoint import STEP_BASE, all_finite, env_steps_of, restore_checkpoint, strong_types
 from stablemimic_jax.config import TrainConfig, validate_config
-from stablemimic_jax.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
-from stablemimic_jax.rewards import REGIME_NAMES
-from stablemimic_jax.robot import RobotSpec
-from stablemimic_jax.runctl import GUARD_METRIC
-from stablemimic_jax.sampler import SamplerState, update_from_rollout
+from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
+from stablemimic_jax.envs.rewards import REGIME_NAMES
+from stablemimic_jax.robots.spec import RobotSpec
+from stablemimic_jax.runs.runctl import GUARD_METRIC
+from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 
 # Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
 # to average" stays visible in metrics.csv (TensorBoard skips non-finite values).
@@ -156,9 +156,9 @@ class _Compiled:
 def load_libraries(cfg: TrainConfig, robot: RobotSpec = g1.SPEC):
     """Command and get-up MotionLibrary (the robot's key bodies only). Raises MotionFormatError on
     bad files."""
-    from stablemimic_jax.getup_segments import segment_getups
-    from stablemimic_jax.motion import MotionLibrary, load_motions
-    from stablemimic_jax.motion_io import MOTION_ARRAYS
+    from stablemimic_jax.motion.getup_segments import segment_getups
+    from stablemimic_jax.motion.library import MotionLibrary, load_motions
+    from stablemimic_jax.motion.io import MOTION_ARRAYS
 
     def lib(paths, segment=False):
         motions = load_motions(list(paths))
@@ -177,7 +177,7 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, command=None, getup=None, robot: RobotSpec = g1.SPEC):
         validate_config(cfg)
-        from stablemimic_jax.env import G1Env  # heavy import (mujoco / mjx)
+        from stablemimic_jax.envs.env import G1Env  # heavy import (mujoco / mjx)
 
         self.cfg = cfg
         # Data parallel: environments (and with them every minibatch) are split over a 1-D device

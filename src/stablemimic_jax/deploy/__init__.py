@@ -1,0 +1,1 @@
+"""The deployable actor: ONNX export."""

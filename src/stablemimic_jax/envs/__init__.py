@@ -1,0 +1,1 @@
+"""The MJX environment: observations, features, kernels, rewards, randomization, sampler."""

@@ -1,0 +1,1 @@
+"""Matched evaluation in plain MuJoCo: protocol, metrics, policies, worker pool, runner."""

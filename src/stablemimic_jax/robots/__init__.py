@@ -1,0 +1,1 @@
+"""The robot description: `RobotSpec` and the G1's spec."""

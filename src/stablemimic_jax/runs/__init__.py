@@ -1,0 +1,1 @@
+"""A training run on the host: the loop, its log, signals, checkpoints and the resume artifact."""

@@ -1,0 +1,1 @@
+"""Physics backends (MJX `jax` / `warp`; C MuJoCo in the evaluator)."""

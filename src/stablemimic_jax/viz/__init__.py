@@ -1,0 +1,1 @@
+"""Rendering: renderer, overlays, strips, videos, closed-loop push rollouts, reward plots."""
