@@ -360,7 +360,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="cap each rollout: tracking clips truncated to S s, recovery rollouts to S s in total")
     p.add_argument("--command", choices=("live", "held"), default="live",
                    help="recovery: live command (default) or held at the push onset")
-    p.add_argument("--disturbances", type=Path, default=None, help="default experiments/disturbances.json")
+    p.add_argument("--disturbances", type=Path, default=None, help="default the package's evaluation/disturbances.json")
     p.add_argument("--name", default=None, help="policy name in the tables")
     args = p.parse_args(argv)
 

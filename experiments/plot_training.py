@@ -14,7 +14,7 @@ import math
 import sys
 from pathlib import Path
 
-from stablemimic_jax.envs.rewards import REGIME_NAMES
+from stablemimic_jax.envs.regimes import REGIME_NAMES
 
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from stablemimic_jax.evaluation import runner as ev
+from stablemimic_jax.math import np_yaw_of
 from stablemimic_jax.robots import g1
 
 
@@ -54,7 +55,7 @@ def test_mpbpe_one_cm_offset_is_13_14_cm_with_b14(traj):
     k = np.arange(T)[:, None, None]
     rel = ev.pelvis_relative(pos, q)
     acc = rel + np.array([1e-3, 0.0, 0.0]) * 0.5 * k ** 2 * (np.arange(14) != ev.ROOT)[None, :, None]
-    yaw = ev.heading_yaw(q)[:, None]
+    yaw = np_yaw_of(q)[:, None]
     c, s = np.cos(yaw), np.sin(yaw)
     world = np.stack([c * acc[..., 0] - s * acc[..., 1], s * acc[..., 0] + c * acc[..., 1], acc[..., 2]], -1)
     world += pos[:, ev.ROOT:ev.ROOT + 1]

@@ -67,3 +67,130 @@ def test_a_config_written_before_the_split_still_loads():
 
     params = jax.eval_shape(N.make_networks(cfg.actor, layout=layout).init, jax.random.PRNGKey(0))
     assert (N.param_count(params["actor"]), N.param_count(params["critic"])) == (1_298_301, 896_001)
+
+
+# ====================================================================== the package layout
+# Which subpackages each one may import (every import counts, also one inside a function or
+# under TYPE_CHECKING). "core" is the top-level modules (config, math, paths). Read it bottom-up:
+# the robot, the physics, the motions, the env, the learners, a training run, the deployable
+# policy, the matched evaluation, the pictures.
+ALLOWED = {
+    "core": set(),
+    "robots": {"core"},
+    "sim": {"core"},
+    "motion": {"core", "robots"},
+    "envs": {"core", "robots", "sim", "motion"},
+    "learning": {"core", "robots", "sim", "motion", "envs"},
+    "runs": {"core", "robots", "sim", "motion", "envs", "learning"},
+    "deploy": {"core", "robots", "envs", "learning"},
+    "evaluation": {"core", "robots", "sim", "motion", "envs", "learning", "runs", "deploy"},
+    "viz": {"core", "robots", "sim", "motion", "envs", "learning", "runs", "deploy", "evaluation"},
+}
+PKG_DIR = REPO / "src" / "stablemimic_jax"
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(PKG_DIR.parent).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for p in sorted(PKG_DIR.rglob("*.py"))}
+
+
+def _imports(path: Path, modules: dict[str, Path]) -> set[str]:
+    """The project modules ``path`` imports anywhere in its text (a package counts as its
+    ``__init__``; ``from pkg import mod`` counts as ``pkg.mod``)."""
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+                     for a in node.names]
+        else:
+            continue
+        out |= {n for n in names if n.split(".")[0] == "stablemimic_jax" and n != "stablemimic_jax"}
+    return out
+
+
+def _layer(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 2 or parts[1] in ALLOWED else "core"
+
+
+def test_every_module_sits_in_a_layer():
+    for name in _modules():
+        if name != "stablemimic_jax":
+            assert _layer(name) in ALLOWED, name
+
+
+def test_imports_between_subpackages_go_the_allowed_way():
+    modules = _modules()
+    bad = []
+    for name, path in modules.items():
+        if name == "stablemimic_jax":
+            continue
+        src = _layer(name)
+        for dep in _imports(path, modules):
+            dst = _layer(dep)
+            if dst != src and dst not in ALLOWED[src]:
+                bad.append(f"{name} ({src}) imports {dep} ({dst})")
+    assert not bad, "\n".join(bad)
+
+
+def test_no_import_cycles_between_modules():
+    modules = _modules()
+    graph = {n: {d for d in _imports(p, modules) if d in modules} for n, p in modules.items()}
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n):
+        state[n] = 1
+        stack.append(n)
+        for d in sorted(graph[n]):
+            if state.get(d) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d):] + [d]))
+            if d not in state:
+                visit(d)
+        stack.pop()
+        state[n] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n)
+
+
+def test_the_layering_check_sees_a_lazy_upward_import(tmp_path, monkeypatch):
+    """The checks above read imports inside functions too: one lazy import of the trainer from
+    the env is reported."""
+    fake = tmp_path / "stablemimic_jax"
+    for p in PKG_DIR.rglob("*.py"):
+        dst = fake / p.relative_to(PKG_DIR)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text(p.read_text())
+    kern = fake / "envs" / "kernels.py"
+    kern.write_text(kern.read_text() + "\n\ndef _late():\n    from stablemimic_jax.learning import ppo  # noqa\n")
+    monkeypatch.setattr(sys.modules[__name__], "PKG_DIR", fake)
+    import pytest
+
+    with pytest.raises(AssertionError, match="envs.kernels .envs. imports stablemimic_jax.learning.ppo"):
+        test_imports_between_subpackages_go_the_allowed_way()
+
+
+def test_src_reads_nothing_from_experiments():
+    """The package holds its own data (the disturbance table is package data): no string in
+    ``src/`` other than a docstring names the ``experiments/`` folder."""
+    import ast
+
+    for path in PKG_DIR.rglob("*.py"):
+        tree = ast.parse(path.read_text())
+        docs = {id(n.body[0].value) for n in ast.walk(tree)
+                if isinstance(n, (ast.Module, ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef))
+                and n.body and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
+                assert "experiments/" not in node.value and node.value != "experiments", (path, node.value)

@@ -122,6 +122,11 @@ def test_push_rollout_ghost_and_overlay(tmp_path):
     terms = RR.kernel_terms(ro)
     assert terms["K"].shape == (T,) and np.all((terms["K"] >= 0) & (terms["K"] <= 1 + 1e-6))
     assert terms["K"][0] > 0.9  # starts on the reference (lifted by <= 2 mm, zero velocity error)
+    # the plotted reward is the env's per-step tracking term (reward table x dt), not lambda_cmd K
+    from stablemimic_jax.config import RewardConfig
+    rc = RewardConfig()
+    np.testing.assert_allclose(terms["reward_tracking"], rc.lambda_cmd * terms["K"] * rc.kernel.total_weight * 0.02,
+                               rtol=1e-5, atol=1e-7)
     fig = RR.plot_rollout(ro, terms, path=tmp_path / "plot.png")
     assert len(fig.axes) == 3 and (tmp_path / "plot.png").stat().st_size > 10_000
 

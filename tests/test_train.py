@@ -35,7 +35,7 @@ from stablemimic_jax.runs import checkpoint as C  # noqa: E402
 from stablemimic_jax import config as Cfg  # noqa: E402
 from stablemimic_jax.learning import networks as N  # noqa: E402
 from stablemimic_jax import paths as P  # noqa: E402
-from stablemimic_jax.envs import rewards as R  # noqa: E402
+from stablemimic_jax.envs import regimes as R  # noqa: E402
 from stablemimic_jax.runs import runctl as RC  # noqa: E402
 from stablemimic_jax.runs import runlog as RL  # noqa: E402
 from stablemimic_jax.runs import train as T  # noqa: E402
@@ -239,7 +239,7 @@ def test_resume_equals_straight_run(tiny, tmp_path):
     (ck / "ckpt_00000006.orbax-checkpoint-tmp-1712345678").mkdir()
     (ck / "ckpt_00000005").mkdir()
     assert C.resolve_checkpoint(run).name == "ckpt_00000004"
-    restored = _host(tr.restore(run))
+    restored = _host(C.restore_checkpoint(run, tr.abstract_state()))
     for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(x, y)
     with pytest.raises(FileNotFoundError, match="incomplete"):
@@ -514,7 +514,7 @@ def test_artifact_resume_matches_checkpoint_resume(tiny, tmp_path):
     sizes = [pm["bytes"] for pm in manifest["parts"]]
     assert len(sizes) == 2 and max(sizes) <= 16 * 2**20 and 25e6 < sum(sizes) < 30e6, sizes
 
-    ck = tr.restore(run)
+    ck = C.restore_checkpoint(run, tr.abstract_state())
     a = A.restore_artifact(art, tr)
     _assert_equal_trees(_stored(ck), _stored(a))
     assert jax.tree.structure(a.env_state) == jax.tree.structure(ck.env_state)
@@ -522,7 +522,7 @@ def test_artifact_resume_matches_checkpoint_resume(tiny, tmp_path):
     _assert_equal_trees(A.restore_artifact(art, tr).env_state, a.env_state)  # ... deterministically
 
     # with the checkpoint's env states put back, the next update is the same, bit for bit
-    a = a.replace(env_state=tr.restore(run).env_state)
+    a = a.replace(env_state=C.restore_checkpoint(run, tr.abstract_state()).env_state)
     ts_ck, m_ck = tr.update(*tr.rollout(ck))
     ts_a, m_a = tr.update(*tr.rollout(a))
     _assert_equal_trees(ts_ck, ts_a)
@@ -532,8 +532,8 @@ def test_artifact_resume_matches_checkpoint_resume(tiny, tmp_path):
     pol = tmp_path / "policies" / "moe_tiny"
     shutil.copytree(art, pol / "artifact")
     kind, params, norm, tau = C.load_checkpoint_params(pol)
-    _assert_equal_trees(tr.restore(run).params, params)
-    _assert_equal_trees(tr.restore(run).normalizer, norm)
+    _assert_equal_trees(C.restore_checkpoint(run, tr.abstract_state()).params, params)
+    _assert_equal_trees(C.restore_checkpoint(run, tr.abstract_state()).normalizer, norm)
     assert (kind, tau) == ("moe", cfg.ppo.gate_tau)
     args = cli._parser().parse_args(["--resume", str(pol), "--iterations", "3"])
     assert cli.build_config(args) == dataclasses.replace(cfg, iterations=3)
@@ -551,13 +551,13 @@ def test_healing_checkpoint_truncation_and_horizon(tiny, tmp_path, capsys):
     c3 = dataclasses.replace(cfg, iterations=3, checkpoint_every=1)
     T.train(c3, run, trainer=tr)
     ck1, ck2, ck3 = C.complete_checkpoints(run)
-    good2 = _host(tr.restore(ck2))
+    good2 = _host(C.restore_checkpoint(ck2, tr.abstract_state()))
 
     # truncate the biggest data file of the newest checkpoint
     big = max((p for p in ck3.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
     big.write_bytes(big.read_bytes()[: big.stat().st_size // 2])
     capsys.readouterr()
-    ts = tr.restore(run)
+    ts = C.restore_checkpoint(run, tr.abstract_state())
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"warning: {ck3}: cannot restore (") and err[0].endswith(f"); using {ck2}")
     _assert_equal_trees(good2, ts)
@@ -566,7 +566,7 @@ def test_healing_checkpoint_truncation_and_horizon(tiny, tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith(f"warning: {ck3}: cannot restore")
     _assert_equal_trees(good2.params, params)
     with pytest.raises(C.CheckpointError, match=re.escape(f"{ck3}: cannot restore")):
-        tr.restore(ck3)  # an explicit checkpoint does not fall back
+        C.restore_checkpoint(ck3, tr.abstract_state())  # an explicit checkpoint does not fall back
 
     # resume: from ckpt 2; metrics.csv row 3 of the first run is dropped, iteration 3 logged again
     out = capsys.readouterr()
@@ -574,7 +574,7 @@ def test_healing_checkpoint_truncation_and_horizon(tiny, tmp_path, capsys):
     out = capsys.readouterr()
     assert f"resumed from {ck2} at iteration 2" in out.out and "dropped 1 row(s)" in out.out
     assert [r.split(",")[0] for r in (run / "metrics.csv").read_text().splitlines()[1:]] == ["1", "2", "3"]
-    assert C.resolve_checkpoint(run) == ck3 and int(tr.restore(ck3).iteration) == 3  # healed: rewritten
+    assert C.resolve_checkpoint(run) == ck3 and int(C.restore_checkpoint(ck3, tr.abstract_state()).iteration) == 3  # healed: rewritten
     starts = sorted([e.step for e in _tb_events(f) if e.HasField("session_log")] for f in (run / "tb").iterdir())
     assert starts == [[], [3]]
 
@@ -639,7 +639,7 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
     assert "nothing saved" in err[0] and "ckpt_00000002" in err[0]
     assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000001", "ckpt_00000002"]
     for ck in C.complete_checkpoints(run):
-        assert C.nonfinite_fields(tr.restore(ck)) == []
+        assert C.nonfinite_fields(C.restore_checkpoint(ck, tr.abstract_state())) == []
     assert C.nonfinite_fields(A.restore_artifact(run, tr)) == []
 
 

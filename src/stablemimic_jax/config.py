@@ -19,6 +19,31 @@ from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS
 PRESETS = ("moe", "mlp", "tracking_only")
 SIZES = ("full", "smoke")
 ACTORS = ("moe", "mlp")
+# The one home of every string-valued option's allowed values (validate_config and the code that
+# branches on the value both check through `check_choice`).
+CHOICES = {
+    "env.physics_impl": ("jax", "warp"),
+    "env.rewards.weight_units": ("per_second", "per_step"),
+    "ppo.schedule": ("adaptive", "fixed"),
+    "ppo.entropy_reduction": ("mean", "sum"),
+    "ppo.grad_clip": ("per_network", "global"),
+    "ppo.transition_coef_on": ("gate_ce", "alignment"),
+}
+
+
+def choice_error(key: str, value) -> str | None:
+    """The message for a value outside ``CHOICES[key]``, else None."""
+    allowed = CHOICES[key]
+    if value in allowed:
+        return None
+    return f"{key} must be one of {', '.join(repr(a) for a in allowed)}, got {value!r}"
+
+
+def check_choice(key: str, value) -> None:
+    """ValueError unless ``value`` is one of ``CHOICES[key]``."""
+    msg = choice_error(key, value)
+    if msg:
+        raise ValueError(msg)
 
 
 @dataclass(frozen=True)
@@ -337,8 +362,6 @@ def validate_config(cfg: TrainConfig) -> None:
             errs.append(f"ppo.{name} must be >= 1, got {getattr(p, name)}")
     if cfg.env.history < 1:
         errs.append(f"env.history must be >= 1 observation frames, got {cfg.env.history}")
-    if cfg.env.physics_impl not in ("jax", "warp"):
-        errs.append(f"env.physics_impl must be 'jax' or 'warp' (MJX), got {cfg.env.physics_impl!r}")
     if cfg.devices < 1:
         errs.append(f"devices must be >= 1, got {cfg.devices}")
     elif p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % (p.minibatches * cfg.devices):
@@ -361,12 +384,10 @@ def validate_config(cfg: TrainConfig) -> None:
                  "transition_coef", "normalizer_std_eps"):
         if getattr(p, name) < 0.0:
             errs.append(f"ppo.{name} must be >= 0, got {getattr(p, name)}")
-    for name, allowed in (("schedule", ("adaptive", "fixed")), ("entropy_reduction", ("mean", "sum")),
-                          ("grad_clip", ("per_network", "global")), ("transition_coef_on", ("gate_ce", "alignment"))):
-        if getattr(p, name) not in allowed:
-            errs.append(f"ppo.{name} must be one of {', '.join(repr(a) for a in allowed)}, got {getattr(p, name)!r}")
-    if cfg.env.rewards.weight_units not in ("per_second", "per_step"):
-        errs.append(f"env.rewards.weight_units must be 'per_second' or 'per_step', got {cfg.env.rewards.weight_units!r}")
+    values = {"env.physics_impl": cfg.env.physics_impl, "env.rewards.weight_units": cfg.env.rewards.weight_units,
+              **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
+                                                      "transition_coef_on")}}
+    errs += [m for m in (choice_error(k, values[k]) for k in CHOICES) if m]
     if not cfg.env.action_clip > 0.0:
         errs.append(f"env.action_clip must be > 0, got {cfg.env.action_clip}")
     if cfg.iterations < 1:

@@ -1,12 +1,14 @@
-"""Rotation helpers in jnp, quaternions (w, x, y, z) as in MuJoCo.
+"""Rotation helpers, quaternions (w, x, y, z) as in MuJoCo: the one home of quaternion math.
 
-Shared by the MJX environment and the plain-MuJoCo evaluation so both build observations and
-rewards with the same code.
+The jnp forms are shared by the MJX environment and the plain-MuJoCo evaluation so both build
+observations and rewards with the same code; the numpy forms (``np_*``, at the end) serve the
+host-side code (motion conversion, evaluation metrics and pushes).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 
 def quat_mul(a, b):
@@ -92,3 +94,52 @@ def projected_gravity(q):
     """World gravity direction (0, 0, -1) expressed in the body frame of q."""
     g = jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0], dtype=q.dtype), q.shape[:-1] + (3,))
     return quat_rotate_inv(q, g)
+
+
+# ====================================================================== numpy forms (host side: motion
+# conversion, the plain-MuJoCo evaluator's metrics and pushes)
+
+def np_quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def np_quat_conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def np_quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle) of unit quaternions, shortest rotation."""
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    small = s < 1e-12
+    scale = np.where(small, 2.0 / q[..., :1], 2.0 * np.arctan2(s, q[..., :1]) / np.where(small, 1.0, s))
+    return v * scale
+
+
+def np_slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Spherical interpolation between unit quaternions (N, 4) with weights a (N,)."""
+    dot = np.sum(q0 * q1, axis=-1)
+    q1 = np.where(dot[:, None] < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin = np.sin(theta)
+    near = sin < 1e-8
+    safe = np.where(near, 1.0, sin)
+    w0 = np.where(near, 1.0 - a, np.sin((1.0 - a) * theta) / safe)
+    w1 = np.where(near, a, np.sin(a * theta) / safe)
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def np_yaw_of(q: np.ndarray) -> np.ndarray:
+    """Heading (yaw about world z) of (w, x, y, z) quaternions; the numpy form of `yaw_of`."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

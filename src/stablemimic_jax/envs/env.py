@@ -49,12 +49,11 @@ from stablemimic_jax.envs.features import (command_features, critic_body_feature
                                       robot_geom_extent, robot_view)
 from stablemimic_jax.envs.kernels import KERNEL_TERMS, pose_similarity, relative_ref_positions, tracking_kernel
 from stablemimic_jax.motion.library import MotionLibrary, ReferenceFrame
+from stablemimic_jax.envs.regimes import RECOVERY, REGIME_NAMES, TRACKING, TRANSITION  # noqa: F401  (re-exported)
 from stablemimic_jax.envs.randomization import Randomization, perturbed_qpos_qvel, randomized_model, sample_randomization
 from stablemimic_jax.robots.spec import RobotSpec
 from stablemimic_jax.envs.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
 
-TRACKING, RECOVERY, TRANSITION = R.TRACKING, R.RECOVERY, R.TRANSITION
-REGIME_NAMES = R.REGIME_NAMES
 # Why an episode ended (counted per rollout by the trainer). Tracking failures by cause are
 # BeyondMimic's three terminations; a step can carry several tracking causes at once.
 TERMINATION_CAUSES = ("tracking_anchor_height", "tracking_anchor_ori", "tracking_ee_height",

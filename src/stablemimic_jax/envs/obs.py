@@ -19,7 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
-from stablemimic_jax.envs.rewards import REGIME_NAMES
+from stablemimic_jax.envs.regimes import REGIME_NAMES
 from stablemimic_jax.robots.spec import RobotSpec
 
 GROUP_NOTES = {

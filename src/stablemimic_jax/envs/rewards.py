@@ -28,10 +28,9 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from stablemimic_jax.config import RewardConfig
+from stablemimic_jax.config import RewardConfig, check_choice
+from stablemimic_jax.envs.regimes import RECOVERY, TRACKING, TRANSITION
 
-TRACKING, RECOVERY, TRANSITION = 0, 1, 2  # regime ids (env.py re-exports them)
-REGIME_NAMES = ("tracking", "recovery", "transition")  # indexed by the regime ids
 
 
 class RewardContext(NamedTuple):
@@ -112,11 +111,8 @@ TASK_TERMS = ("tracking", "recovery", "transition")
 
 def step_scale(rc: RewardConfig, dt: float) -> float:
     """Multiplier from a term's weight to its per-step contribution."""
-    if rc.weight_units == "per_second":
-        return dt
-    if rc.weight_units == "per_step":
-        return 1.0
-    raise ValueError(f"env.rewards.weight_units must be 'per_second' or 'per_step', got {rc.weight_units!r}")
+    check_choice("env.rewards.weight_units", rc.weight_units)
+    return dt if rc.weight_units == "per_second" else 1.0
 
 
 def compute(ctx: RewardContext, rc: RewardConfig, dt: float) -> tuple[jax.Array, dict[str, Any]]:
@@ -135,3 +131,8 @@ def task_reward(regime, alpha, k_cmd, k_get, rc: RewardConfig):
                         joint_pos=z, soft_lo=z, soft_hi=z, self_contacts=jnp.zeros(()),
                         joint_power=jnp.zeros(()), recovered=jnp.zeros((), bool))
     return sum(t.weight * t.func(ctx) for t in reward_terms(rc) if t.name in TASK_TERMS)
+
+
+def task_reward_per_step(regime, alpha, k_cmd, k_get, rc: RewardConfig, dt: float):
+    """`task_reward` as the env adds it to a step's reward (x `step_scale`: dt for per-second weights)."""
+    return step_scale(rc, dt) * task_reward(regime, alpha, k_cmd, k_get, rc)

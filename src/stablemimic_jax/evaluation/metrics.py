@@ -51,12 +51,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from stablemimic_jax import math as M
 from stablemimic_jax.evaluation.protocol import (DT, FALL_HEIGHT, FALL_TILT_DEG, INIT_SECONDS, LIMBS,
                                            RECOVER_HEIGHT_FRACTION, RECOVER_MPBPE_MM, RECOVER_WINDOW_S, ROOT,
                                            SIM_DT, WINDOW_STEPS, Reference)
 
 if TYPE_CHECKING:
-    from stablemimic_jax.evaluation.runner import Push
+    from stablemimic_jax.evaluation.protocol import Push
 
 
 # ---------------------------------------------------------------------- the paper's numbers
@@ -78,16 +79,11 @@ def paper_label(method: str) -> str:
 
 
 # ====================================================================== metrics (pure numpy)
-def heading_yaw(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 def pelvis_relative(pos: np.ndarray, root_quat: np.ndarray, root: int = ROOT) -> np.ndarray:
     """(T, B, 3) body positions relative to body ``root``, rotated into its yaw frame."""
     pos = np.asarray(pos, np.float64)
     d = pos - pos[:, root:root + 1]
-    yaw = heading_yaw(np.asarray(root_quat, np.float64))[:, None]
+    yaw = M.np_yaw_of(np.asarray(root_quat, np.float64))[:, None]
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1)
 

@@ -9,7 +9,7 @@ frame; the first ``INIT_SECONDS`` = 1.0 s (50 frames, the common initialization 
 excluded from all metrics (``eval_metrics``).
 
 Recovery protocol (``evaluation.Runner.recovery_trial``, disturbances from ``make_disturbances``, stored in
-``experiments/disturbances.json``): 100 trials, 25 per direction (+x, -x, +y, -y in the torso's
+``stablemimic_jax/evaluation/disturbances.json``, package data): 100 trials, 25 per direction (+x, -x, +y, -y in the torso's
 heading frame at the push onset, i.e. +x pushes the robot forward), a 0.2 s horizontal force
 (``xfrc_applied`` on ``torso_link``, world-fixed direction during the push) with magnitude
 stratified over [525, 575] N (25 strata of 2 N per direction, one uniform draw in each), dance
@@ -31,15 +31,16 @@ from typing import Any
 
 import numpy as np
 
-from stablemimic_jax.robots import g1
+from stablemimic_jax import math as M
 from stablemimic_jax import paths
+from stablemimic_jax.robots import g1
 from stablemimic_jax.config import ResetConfig
 from stablemimic_jax.motion.library import ReferenceFrame
 from stablemimic_jax.robots.spec import RobotSpec
 
 REPO = paths.REPO_ROOT
 DEFAULT_MOTIONS = Path(paths.DEFAULT_MOTIONS[0])
-DISTURBANCES_FILE = REPO / "experiments" / "disturbances.json"
+DISTURBANCES_FILE = Path(__file__).with_name("disturbances.json")  # package data (`write_disturbances` makes it)
 
 ROBOT = g1.SPEC  # the robot of the protocol (the Runner takes another)
 DT = ROBOT.control_dt
@@ -192,7 +193,7 @@ def make_disturbances(seed: int = DISTURBANCE_SEED, clips: Sequence[str] | None 
     return {
         "version": 1,
         "seed": seed,
-        "generator": "stablemimic_jax.evaluation.runner.make_disturbances(seed)",
+        "generator": "stablemimic_jax.evaluation.protocol.make_disturbances(seed)",
         "body": ROBOT.anchor_body,
         "duration_s": PUSH_DURATION_S,
         "onset_s_after_start": PUSH_ONSET_S,
@@ -205,6 +206,22 @@ def make_disturbances(seed: int = DISTURBANCE_SEED, clips: Sequence[str] | None 
         "clip": "by name; when the evaluated motions lack it, clip_index modulo the number of clips",
         "trials": trials,
     }
+
+
+@dataclasses.dataclass
+class Push:
+    step: int             # first control step (0-based) with the force on
+    steps: int            # number of control steps
+    direction: tuple[float, float]  # in the torso heading frame at the onset
+    magnitude: float      # N
+
+    def world_force(self, torso_quat: np.ndarray) -> np.ndarray:
+        """(3,) world force: ``direction`` in the heading (yaw) frame of ``torso_quat`` (w x y z),
+        horizontal, of ``magnitude`` N (fixed at the onset for the whole push)."""
+        yaw = M.np_yaw_of(np.asarray(torso_quat))
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = self.direction
+        return self.magnitude * np.array([c * dx - s * dy, s * dx + c * dy, 0.0])
 
 
 def load_disturbances(path: str | os.PathLike = DISTURBANCES_FILE) -> dict:

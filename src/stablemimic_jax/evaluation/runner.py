@@ -47,7 +47,6 @@ This module is the evaluator's public entry: it re-exports their public names (`
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import time
 import warnings
@@ -60,9 +59,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from stablemimic_jax import math as M
 from stablemimic_jax.envs import features as F
 from stablemimic_jax.sim import physics as P
-from stablemimic_jax.evaluation.metrics import heading_yaw, analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
+from stablemimic_jax.evaluation.metrics import analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
 from stablemimic_jax.evaluation.protocol import (DIVERGE_DISTANCE_M, DIVERGE_JOINT_RAD, DIVERGE_QACC, DT, FLOOR_MARGIN,
                                            HORIZON_S, MUJOCO_BAD_WARNINGS, PUSH_DURATION_S, PUSH_ONSET_S, ROBOT, ROOT,
                                            Reference)
@@ -75,7 +75,7 @@ from stablemimic_jax.evaluation.metrics import (PAPER_METHODS, PAPER_ROWS, PAPER
                                           pelvis_relative, pooled_window_metrics, window_metrics)
 from stablemimic_jax.evaluation.policy import (JaxPolicy, OnnxPolicy, ZeroPolicy, describe_policy, load_policy,  # noqa: F401
                                          policy_layout, resolve_policy)
-from stablemimic_jax.evaluation.protocol import (DEFAULT_MOTIONS, DIRECTIONS, DISTURBANCES_FILE, FALL_HEIGHT,  # noqa: F401
+from stablemimic_jax.evaluation.protocol import (DEFAULT_MOTIONS, DIRECTIONS, Push, DISTURBANCES_FILE, FALL_HEIGHT,  # noqa: F401
                                            FALL_TILT_DEG, FORCE_RANGE, INIT_SECONDS, LIMBS, MAX_START_FRAME,
                                            N_SUBSTEPS, POST_FALL_S, RECOVER_HEIGHT_FRACTION, RECOVER_MPBPE_MM,
                                            RECOVER_WINDOW_S, SIM_DT, WINDOW_STEPS, load_disturbances,
@@ -110,22 +110,6 @@ def mujoco_log_to(folder: str | os.PathLike):
 
 
 # ====================================================================== runner
-@dataclasses.dataclass
-class Push:
-    step: int             # first control step (0-based) with the force on
-    steps: int            # number of control steps
-    direction: tuple[float, float]  # in the torso heading frame at the onset
-    magnitude: float      # N
-
-    def world_force(self, torso_quat: np.ndarray) -> np.ndarray:
-        """(3,) world force: ``direction`` in the heading (yaw) frame of ``torso_quat`` (w x y z),
-        horizontal, of ``magnitude`` N (fixed at the onset for the whole push)."""
-        yaw = heading_yaw(np.asarray(torso_quat))
-        c, s = np.cos(yaw), np.sin(yaw)
-        dx, dy = self.direction
-        return self.magnitude * np.array([c * dx - s * dy, s * dx + c * dy, 0.0])
-
-
 class Runner:
     """Plain-MuJoCo closed loop for one policy (see the module docstring).
 
@@ -174,7 +158,7 @@ class Runner:
         d.qpos[7:] = np.clip(ref.joint_pos[frame], self.joint_lo, self.joint_hi)
         d.qvel[:3] = ref.root_lin_vel[frame]
         ang = np.zeros(3)
-        mujoco.mju_rotVecQuat(ang, ref.root_ang_vel[frame].astype(np.float64), _conj(q))
+        mujoco.mju_rotVecQuat(ang, ref.root_ang_vel[frame].astype(np.float64), M.np_quat_conj(q))
         d.qvel[3:6] = ang
         d.qvel[6:] = ref.joint_vel[frame]
         P.mj_kinematics(self.model, d)
@@ -403,10 +387,6 @@ class Runner:
                 "key_lin_vel": rec["key_lin_vel"], "joint_pos": rec["joint_pos"], "gate": rec["gate"],
                 "cmd_frame": rec["cmd_frame"]}
         return {"summary": res, "trajectory": traj, "window": window}
-
-
-def _conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def make_frame_fn(key_body_ids: np.ndarray, root_body: int, robot: RobotSpec = ROBOT,

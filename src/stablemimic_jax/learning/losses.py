@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from stablemimic_jax.config import PPOLossConfig
+from stablemimic_jax.config import PPOLossConfig, check_choice
 from stablemimic_jax.learning.networks import (GATE_MOTION, GATE_RECOVERY, Networks, NormalizerParams, entropy,
                                       kl_diag_gaussian, log_prob, normalize)
 
@@ -196,10 +196,9 @@ def ppo_loss(params: Any, networks: Networks, normalizer_params: NormalizerParam
     surrogate = ppo_surrogate(new_log_prob, batch.log_prob, advantages, config.clip)
     v_loss = value_loss(values, batch.value_targets, batch.values, config.clip, config.value_clipped)
     ent = jnp.mean(entropy(log_std, mean.shape[-1]))
+    check_choice("ppo.entropy_reduction", config.entropy_reduction)
     if config.entropy_reduction == "mean":
         ent = ent / mean.shape[-1]
-    elif config.entropy_reduction != "sum":
-        raise ValueError(f"entropy_reduction must be 'sum' or 'mean', got {config.entropy_reduction!r}")
 
     zero = jnp.zeros((), mean.dtype)
     if "gate_logits" in aux:

@@ -36,7 +36,6 @@ The host loop with logging and checkpoints is ``stablemimic_jax.runs.train.train
 from __future__ import annotations
 
 import functools
-import os
 import time
 import warnings
 from typing import Any, Callable, NamedTuple
@@ -50,12 +49,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stablemimic_jax.robots import g1
 from stablemimic_jax.learning import networks as N
-from stablemimic_jax.runs.checkpoint import STEP_BASE, all_finite, env_steps_of, restore_checkpoint, strong_types
-from stablemimic_jax.config import TrainConfig, validate_config
+from stablemimic_jax.learning.state import GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
+from stablemimic_jax.config import TrainConfig, check_choice, validate_config
 from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
-from stablemimic_jax.envs.rewards import REGIME_NAMES
+from stablemimic_jax.envs.regimes import REGIME_NAMES
 from stablemimic_jax.robots.spec import RobotSpec
-from stablemimic_jax.runs.runctl import GUARD_METRIC
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 
 # Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
@@ -125,6 +123,7 @@ def clip_each_network(max_norm: float) -> optax.GradientTransformation:
 
 def make_optimizer(max_grad_norm: float, learning_rate: float, grad_clip: str = "per_network"
                     ) -> optax.GradientTransformation:
+    check_choice("ppo.grad_clip", grad_clip)
     clip = clip_each_network if grad_clip == "per_network" else optax.clip_by_global_norm
 
     def chain(learning_rate):
@@ -428,7 +427,3 @@ class Trainer:
     def compile_s(self) -> dict[str, float]:
         return {c.name: c.compile_s for c in (self._init, self.rollout, self.update, self.train_step, self._warm)
                 if c.compile_s is not None}
-
-    # ------------------------------------------------------------------ checkpoints
-    def restore(self, path: str | os.PathLike) -> TrainingState:
-        return restore_checkpoint(path, self.abstract_state())

@@ -9,50 +9,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from stablemimic_jax import math as M
 from stablemimic_jax.robots import g1
 from stablemimic_jax.motion.io import CSV_FPS, MOTION_FPS, Motion, check_frames, model_info
-
-
-# ----------------------------------------------------------------------------- quaternions (numpy, w x y z)
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
-
-
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def _quat_log(q: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle) of unit quaternions, shortest rotation."""
-    q = np.where(q[..., :1] < 0.0, -q, q)
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    small = s < 1e-12
-    scale = np.where(small, 2.0 / q[..., :1], 2.0 * np.arctan2(s, q[..., :1]) / np.where(small, 1.0, s))
-    return v * scale
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Spherical interpolation between unit quaternions (N, 4) with weights a (N,)."""
-    dot = np.sum(q0 * q1, axis=-1)
-    q1 = np.where(dot[:, None] < 0.0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin = np.sin(theta)
-    near = sin < 1e-8
-    safe = np.where(near, 1.0, sin)
-    w0 = np.where(near, 1.0 - a, np.sin((1.0 - a) * theta) / safe)
-    w1 = np.where(near, a, np.sin(a * theta) / safe)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def _angular_velocity(quat: np.ndarray, dt: float) -> np.ndarray:
@@ -64,7 +23,7 @@ def _angular_velocity(quat: np.ndarray, dt: float) -> np.ndarray:
     nxt = np.concatenate([quat[1:2], quat[2:], quat[-1:]])
     span = np.full((len(quat), 1, 1), 2.0 * dt)
     span[0] = span[-1] = dt
-    return _quat_log(_quat_mul(nxt, _quat_conj(prev))) / span
+    return M.np_quat_log(M.np_quat_mul(nxt, M.np_quat_conj(prev))) / span
 
 
 # ----------------------------------------------------------------------------- conversion
@@ -97,7 +56,7 @@ def convert(csv_array: np.ndarray, fps_in: float = CSV_FPS, fps_out: float = MOT
     lin = arr[i0] * (1.0 - a)[:, None] + arr[i0 + 1] * a[:, None]
     quat_in = arr[:, [6, 3, 4, 5]]  # x y z w -> w x y z
     quat_in /= np.linalg.norm(quat_in, axis=1, keepdims=True)
-    root_quat = _slerp(quat_in[i0], quat_in[i0 + 1], a)
+    root_quat = M.np_slerp(quat_in[i0], quat_in[i0 + 1], a)
     root_pos = lin[:, 0:3]
     joint_pos = lin[:, 7:]
 

@@ -24,8 +24,8 @@ stored rng (the stored rng itself is kept, so the rollout keys after a resume ar
 resume from the full checkpoint). Everything else is restored exactly; the next update differs
 from the full checkpoint's only through those fresh episodes.
 
-Like a checkpoint (:mod:`stablemimic_jax.runs.checkpoint`, whose errors, atomic writes and finiteness
-check it uses), it is never written with a non-finite params / optimizer / normalizer / sampler
+Like a checkpoint (:mod:`stablemimic_jax.runs.checkpoint`; the errors, atomic writes and finiteness
+check of `runs.files` are shared), it is never written with a non-finite params / optimizer / normalizer / sampler
 value (``NonFiniteStateError``).
 """
 
@@ -45,15 +45,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stablemimic_jax.runs.checkpoint import (
+from stablemimic_jax.learning.state import env_steps_of, strong_types
+from stablemimic_jax.runs.files import (
     CheckpointError,
     StructureError,
     atomic_write_text,
     check_finite,
     deployable_from_lookup,
-    env_steps_of,
     short_reason,
-    strong_types,
 )
 from stablemimic_jax.config import config_from_dict, config_to_dict
 

@@ -9,8 +9,8 @@ Two on-disk forms of a ``TrainingState`` (``stablemimic_jax.learning.ppo``):
   a resume from it continues bit-exactly.
 
 * **the resume artifact** ``<run>/artifact/`` (manifest + npz parts, everything except the env
-  states): :mod:`stablemimic_jax.runs.artifact`, which builds on this module's errors, file helpers and
-  finiteness check.
+  states): :mod:`stablemimic_jax.runs.artifact`, which builds on ``runs.files`` (errors, file helpers,
+  finiteness check).
 
 Neither form is ever written with a non-finite params / optimizer / normalizer / sampler value
 (``NonFiniteStateError``). Restoring a run folder's checkpoint heals: a complete checkpoint that
@@ -19,8 +19,9 @@ previous complete one is used.
 
 The entry points that take either form, ``load_checkpoint_params`` (the deployable params, used
 by export and evaluation) and ``resume_source`` / ``resume_config`` / ``run_folder_of`` (what
-``--resume PATH`` continues from), live here and import ``artifact`` inside the function
-(``artifact`` imports this module at module level).
+``--resume PATH`` continues from), live here. What both forms share (errors, atomic writes, the
+finiteness check, the deployable part by leaf path) is :mod:`stablemimic_jax.runs.files`, so
+``artifact`` does not import this module.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ import dataclasses
 import json
 import os
 import re
-import secrets
 import shutil
 import sys
 import time
@@ -41,74 +41,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from stablemimic_jax.config import config_from_dict, config_to_dict
+from stablemimic_jax.learning.state import STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401  (re-exported)
+from stablemimic_jax.runs.files import (  # noqa: F401  (re-exported: the errors and helpers both saved forms share)
+    FINITE_FIELDS, CheckpointError, NonFiniteStateError, StructureError, atomic_write_text, check_finite,
+    deployable_from_lookup, nonfinite_fields, short_reason)
 
 CKPT_RE = re.compile(r"^ckpt_(\d+)$")
-# Fields whose float leaves must be finite before anything is saved.
-FINITE_FIELDS = ("params", "opt_state", "normalizer", "sampler", "lr")
 
-
-class NonFiniteStateError(ValueError):
-    """The training state holds NaN/Inf; it is never written."""
-
-
-class CheckpointError(ValueError):
-    """A checkpoint or artifact that cannot be read (the message names the file)."""
-
-
-class StructureError(CheckpointError):
-    """The saved leaf layout differs from this trainer's TrainingState."""
 
 
 def _warn(msg: str) -> None:
     print(f"warning: {msg}", file=sys.stderr, flush=True)
 
 
-def short_reason(e: BaseException, limit: int = 240) -> str:
-    """One line from an exception chain: the innermost cause's first line (tensorstore errors
-    carry a page-long spec after the useful part)."""
-    x = e
-    while x.__cause__ is not None or (x.__context__ is not None and not x.__suppress_context__):
-        x = x.__cause__ or x.__context__
-    text = (str(x) or type(x).__name__).strip().splitlines()[0].split(" See full TensorStore details")[0]
-    text = f"{type(x).__name__}: {text}" if type(x).__name__ not in ("Exception", "ValueError") else text
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
 # ====================================================================== small file helpers
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``path`` through a hidden tmp file + os.replace; errors name ``path`` itself."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(3)}")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        if e.errno is None:
-            raise OSError(f"cannot write {path}: {e}") from None
-        raise type(e)(e.errno, f"cannot write {path}: {e.strerror or e}") from None
-
-
-STEP_BASE = 1 << 30  # env_steps is stored as two int32 words (hi, lo): hi * STEP_BASE + lo
-
-
-def strong_types(tree):
-    """Drop weak types so that restored checkpoints match the compiled signatures exactly."""
-    return jax.tree.map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, tree)
-
-
-def env_steps_of(ts) -> int:
-    """The training state's env-step counter as a Python int."""
-    hi, lo = (int(v) for v in np.asarray(jax.device_get(ts.env_steps)))
-    return hi * STEP_BASE + lo
-
-
 def leaf_paths(tree) -> list[str]:
     return [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
 
@@ -116,34 +62,6 @@ def leaf_paths(tree) -> list[str]:
 def _nonempty(leaves) -> dict[str, Any]:
     """orbax cannot store zero-size arrays (mjx.Data has some): they are rebuilt on restore."""
     return {f"leaf_{i:05d}": x for i, x in enumerate(leaves) if int(np.prod(x.shape)) > 0}
-
-
-# ====================================================================== finiteness
-def all_finite(tree) -> jax.Array:
-    """() bool: every floating leaf of ``tree`` is finite (traceable: the trainer's in-jit NaN
-    guard uses it too)."""
-    flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
-    return jnp.all(jnp.stack(flags)) if flags else jnp.bool_(True)
-
-
-@jax.jit
-def _finite_flags(groups: dict) -> dict:
-    return {k: all_finite(v) for k, v in groups.items()}
-
-
-def nonfinite_fields(ts) -> list[str]:
-    """Names of the TrainingState fields (of ``FINITE_FIELDS``) holding a NaN/Inf; one jitted
-    all-finite reduction per field, one small device->host transfer."""
-    groups = {k: getattr(ts, k) for k in FINITE_FIELDS if hasattr(ts, k)}
-    flags = jax.device_get(_finite_flags(groups))
-    return [k for k in groups if not bool(flags[k])]
-
-
-def check_finite(ts, what: str) -> None:
-    bad = nonfinite_fields(ts)
-    if bad:
-        raise NonFiniteStateError(f"{what}: the training state at iteration {int(jax.device_get(ts.iteration))} "
-                                  f"has non-finite values in {', '.join(bad)}; not saved")
 
 
 # ====================================================================== checkpoints
@@ -311,36 +229,6 @@ def _deployable_from_checkpoint(ck: Path):
         return arrays.get(f"leaf_{saved[key]:05d}")
 
     return deployable_from_lookup(cfg, lookup, ck)
-
-
-def deployable_from_lookup(cfg, lookup: Callable[[str], Any], where: Path):
-    """``(actor kind, params, normalizer, gate tau)`` of a config, each leaf read by its path
-    (``.params['actor']...``) through ``lookup``; a missing or mis-shaped leaf: StructureError.
-    Shared by the checkpoint and the artifact (``artifact.deployable_from_artifact``) readers."""
-    out = {}
-    for field_name, tree in _deployable_shapes(cfg).items():
-        flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
-        leaves = []
-        for kp, x in flat:
-            key = f".{field_name}{jax.tree_util.keystr(kp)}"
-            a = lookup(key)
-            if a is None or tuple(a.shape) != tuple(x.shape):
-                raise StructureError(f"{where}: {key} is missing or has shape "
-                                     f"{None if a is None else tuple(a.shape)}, expected {tuple(x.shape)}")
-            leaves.append(jnp.asarray(a, x.dtype))
-        out[field_name] = jax.tree.unflatten(treedef, leaves)
-    return cfg.actor, out["params"], out["normalizer"], cfg.ppo.gate_tau
-
-
-def _deployable_shapes(cfg) -> dict:
-    from stablemimic_jax.learning import networks as N
-    from stablemimic_jax.envs import obs as O
-
-    layout = O.make_layout(history=cfg.env.history)
-    nets = N.make_networks(cfg.actor, gate_tau=cfg.ppo.gate_tau, init_std=cfg.ppo.init_std, layout=layout)
-    return {"params": jax.eval_shape(nets.init, jax.random.PRNGKey(0)),
-            "normalizer": jax.eval_shape(lambda: N.init_normalizer_params(
-                std_eps=cfg.ppo.normalizer_std_eps, layout=layout))}
 
 
 def load_checkpoint_params(path: str | os.PathLike):

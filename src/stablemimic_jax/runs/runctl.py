@@ -17,7 +17,8 @@ import signal
 import threading
 from typing import Any
 
-GUARD_METRIC = "guard/nonfinite_update"
+from stablemimic_jax.learning.state import GUARD_METRIC  # noqa: F401  (the learner writes it)
+
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 

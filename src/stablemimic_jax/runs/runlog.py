@@ -16,8 +16,8 @@ import secrets
 import sys
 from pathlib import Path
 
-from stablemimic_jax.runs.checkpoint import atomic_write_text
-from stablemimic_jax.envs.rewards import REGIME_NAMES
+from stablemimic_jax.runs.files import atomic_write_text
+from stablemimic_jax.envs.regimes import REGIME_NAMES
 from stablemimic_jax.runs.runctl import NonfiniteGuard
 
 

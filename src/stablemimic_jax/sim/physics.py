@@ -17,7 +17,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-IMPLS = ("jax", "warp")
+from stablemimic_jax.config import CHOICES, check_choice
+
+IMPLS = CHOICES["env.physics_impl"]
 
 
 class Contacts(NamedTuple):
@@ -31,8 +33,7 @@ class Contacts(NamedTuple):
 
 # ====================================================================== MJX
 def put_model(mj_model: mujoco.MjModel, impl: str = "jax") -> mjx.Model:
-    if impl not in IMPLS:
-        raise ValueError(f"physics impl must be one of {IMPLS}, got {impl!r}")
+    check_choice("env.physics_impl", impl)
     return mjx.put_model(mj_model, impl=impl)
 
 

@@ -260,14 +260,17 @@ def render_rollout(ro: Rollout, out: str | os.PathLike | None = None, width: int
 def kernel_terms(ro: Rollout, kernel=None, robot: RobotSpec = ROBOT) -> dict[str, np.ndarray]:
     """The env's tracking kernel (``kernels.tracking_kernel``, full root position) of every rollout
     frame against the command frame it was shown: ``K`` (normalized by the total weight, in
-    [0, 1]), the six per-family terms ``exp(-e / sigma^2)``, and ``reward_tracking`` =
-    ``lambda_cmd * K`` (the env's tracking-regime task reward). Also ``K_height_only``: the
-    recovery kernel form (root height only) against the same command frame."""
+    [0, 1]), the six per-family terms ``exp(-e / sigma^2)``, and ``reward_tracking``: the env's
+    per-step tracking-regime task reward from the reward table (``rewards.task_reward_per_step``:
+    lambda_cmd K x dt for per-second weights). Also ``K_height_only``: the recovery kernel form
+    (root height only) against the same command frame."""
     import jax
     import jax.numpy as jnp
 
     from stablemimic_jax.envs import features as F
     from stablemimic_jax.envs import kernels as K
+    from stablemimic_jax.envs import rewards as RW
+    from stablemimic_jax.envs.regimes import TRACKING
     from stablemimic_jax.config import EnvConfig
     from stablemimic_jax.evaluation.protocol import Reference
 
@@ -297,11 +300,12 @@ def kernel_terms(ro: Rollout, kernel=None, robot: RobotSpec = ROBOT) -> dict[str
         view = F.robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, kb, root)
         k, terms = K.tracking_kernel(view, r, kc, anchor, height_only=False)
         kh, _ = K.tracking_kernel(view, r, kc, anchor, height_only=True)
-        return k, kh, terms
+        rew = RW.task_reward_per_step(jnp.int32(TRACKING), 1.0, k, 0.0, cfg, robot.control_dt)
+        return k, kh, terms, rew
 
-    k, kh, terms = one(st["qpos"], st["qvel"], st["xpos"], st["xquat"], st["cvel"], st["subtree_com"], ref)
+    k, kh, terms, rew = one(st["qpos"], st["qvel"], st["xpos"], st["xquat"], st["cvel"], st["subtree_com"], ref)
     out = {"K": np.asarray(k) / kc.total_weight, "K_height_only": np.asarray(kh) / kc.total_weight,
-           "reward_tracking": cfg.lambda_cmd * np.asarray(k)}
+           "reward_tracking": np.asarray(rew)}
     out.update({n: np.asarray(v) for n, v in terms.items()})
     return out
 
