@@ -308,3 +308,66 @@ def test_self_contacts_count_the_same_in_mjx_and_c_mujoco():
         assert n_mj == n_mjx, (pose, n_mj, n_mjx)
         counts.append(n_mj)
     assert counts[0] == 0 and counts[1] >= 2, counts
+
+
+# ----------------------------------------------------------------------------- observation producers
+def _inputs_with_action(env, s):
+    x = env._obs_inputs(s)
+    rng = np.random.default_rng(0)
+    return {**x, "last_action": jnp.asarray(rng.normal(size=env.num_joints), jnp.float32)}
+
+
+def test_each_observation_block_holds_what_its_name_says(env_batch):
+    """The frame built from the layout's producers, block by block against an independent
+    computation (tests/obs_semantics.py); the stored frames are these frames."""
+    from obs_semantics import check_frame
+
+    env = env_batch.env
+    s = jax.tree.map(lambda x: x[0], env_batch.state0)
+    x = _inputs_with_action(env, s)
+    check_frame(env.layout, env.layout.frame_from(x), x)
+    check_frame(env.layout, env.layout.frame_from(x, actor=True), x, actor=True)
+    # the critic's newest history frame is this frame (the state's own last action)
+    x0 = env._obs_inputs(s)
+    np.testing.assert_allclose(np.asarray(s.critic_hist[-1]), np.asarray(env.layout.frame_from(x0)), atol=1e-6)
+    # the critic extras in table order: key bodies, floor contact, randomization, regime and timers
+    extras = np.asarray(s.critic_obs[env.layout.actor_size:])
+    contact = np.asarray(env._geom_lowest_z(s.data) < 0.01, np.float32)
+    k = env.layout.critic_size_of("key_bodies")
+    np.testing.assert_array_equal(extras[k:k + len(contact)], contact)
+    from stablemimic_jax.envs.regimes import REGIME_NAMES
+    onehot = extras[-(len(REGIME_NAMES) + 4):-4]
+    np.testing.assert_array_equal(onehot, np.eye(len(REGIME_NAMES))[int(s.regime)])
+
+
+def test_swapping_two_equal_size_producers_is_caught(env_batch):
+    """Two proprio blocks of the same size (joint vel, last action) with their producers swapped:
+    the sizes all still add up, and the block check names the wrong block."""
+    import dataclasses
+
+    from obs_semantics import check_frame
+
+    env = env_batch.env
+    lay = env.layout
+    by = {b.name: b for b in lay.blocks}
+    a, b = by["joint_vel"], by["last_action"]
+    assert a.size == b.size
+    swap = {a.name: dataclasses.replace(a, produce=b.produce), b.name: dataclasses.replace(b, produce=a.produce)}
+    swapped = dataclasses.replace(lay, blocks=tuple(swap.get(x.name, x) for x in lay.blocks))
+    assert (swapped.actor_size, swapped.critic_size) == (lay.actor_size, lay.critic_size)
+    s = jax.tree.map(lambda x: x[0], env_batch.state0)
+    x = _inputs_with_action(env, s)
+    with pytest.raises(AssertionError, match="block joint_vel"):
+        check_frame(swapped, swapped.frame_from(x), x)
+
+
+def test_a_producer_of_the_wrong_size_is_an_error(env_batch):
+    import dataclasses
+
+    env = env_batch.env
+    lay = env.layout
+    bad = tuple(dataclasses.replace(b, produce=lambda x: jnp.zeros(3)) if b.name == "joint_vel" else b
+                for b in lay.blocks)
+    s = jax.tree.map(lambda x: x[0], env_batch.state0)
+    with pytest.raises(ValueError, match="'joint_vel': its producer gave shape"):
+        dataclasses.replace(lay, blocks=bad).frame_from(env._obs_inputs(s))

@@ -158,7 +158,6 @@ def test_runner_observation_matches_env_functions(stand_ref):
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from stablemimic_jax.envs import env as E
     from stablemimic_jax.envs import features as F
     from stablemimic_jax.sim import physics as P
     from stablemimic_jax.motion import library as motion
@@ -186,9 +185,10 @@ def test_runner_observation_matches_env_functions(stand_ref):
     view = F.robot_view(dx.qpos, dx.qvel, dx.xpos, dx.xquat, dx.cvel, dx.subtree_com, key_ids,
                         runner.model.body(g1.ROOT_BODY).id)
     anchor = g1.KEY_BODIES.index(g1.ANCHOR_BODY)
-    want = jnp.concatenate([F.command_features(cref, view, anchor), jnp.zeros(E.GETUP_DIM),
-                            F.proprio_features(view, jnp.asarray(last), jnp.asarray(g1.DEFAULT_JOINT_POS))])
-    np.testing.assert_allclose(frame, np.asarray(want), atol=2e-5, rtol=1e-5)
+    from obs_semantics import check_frame  # what each block must hold, independent of the producers
+
+    inputs = dict(view=view, command=cref, anchor=anchor, last_action=last, default_joint_pos=g1.DEFAULT_JOINT_POS)
+    check_frame(runner.layout, frame, inputs, actor=True)
 
 
 # ----------------------------------------------------------------------------- ONNX

@@ -45,8 +45,7 @@ from stablemimic_jax.envs import obs as O
 from stablemimic_jax.sim import physics as P
 from stablemimic_jax.envs import rewards as R
 from stablemimic_jax.config import EnvConfig
-from stablemimic_jax.envs.features import (command_features, critic_body_features, lowest_geom_z, proprio_features,
-                                      robot_geom_extent, robot_view)
+from stablemimic_jax.envs.features import lowest_geom_z, robot_geom_extent, robot_view
 from stablemimic_jax.envs.kernels import KERNEL_TERMS, pose_similarity, relative_ref_positions, tracking_kernel
 from stablemimic_jax.motion.library import MotionLibrary, ReferenceFrame
 from stablemimic_jax.envs.regimes import RECOVERY, REGIME_NAMES, TRACKING, TRANSITION  # noqa: F401  (re-exported)
@@ -282,17 +281,18 @@ class G1Env:
     # ------------------------------------------------------------------ observations
     def _observe(self, state: State, rng):
         """One actor frame (corrupted), one critic frame (clean, get-up filled), critic extras."""
-        view = self.robot_view(state.data)
-        cmd = self._cmd_ref(state.cmd_clip, state.cmd_frame, state.align_xy)
-        get = self._get_ref(state.get_clip, state.get_frame)
-        cmd_feat = command_features(cmd, view, self.anchor_key)
-        get_feat = command_features(get, view, self.anchor_key)
-        prop = proprio_features(view, state.last_action, self.default_pos)
-        groups = {"command": cmd_feat, "getup": get_feat, "proprio": prop}
-        critic_frame = self.layout.frame(groups)
+        inputs = self._obs_inputs(state)
+        critic_frame = self.layout.frame_from(inputs)  # each block from its producer (`obs.make_layout`)
         clean = jnp.where(self._actor_mask, critic_frame, 0.0)  # the actor's hidden blocks are exact zeros
         noisy = clean + self._noise(rng) + self._encoder_offset(state.rand)
-        return noisy, critic_frame, (view, cmd, get)
+        return noisy, critic_frame, inputs
+
+    def _obs_inputs(self, state: State) -> dict:
+        """What the observation producers read (`features`): the robot view, both references."""
+        return dict(view=self.robot_view(state.data), anchor=self.anchor_key, last_action=state.last_action,
+                    default_joint_pos=self.default_pos,
+                    command=self._cmd_ref(state.cmd_clip, state.cmd_frame, state.align_xy),
+                    getup=self._get_ref(state.get_clip, state.get_frame))
 
     def _encoder_offset(self, rand: Randomization):
         o = jnp.zeros(self.layout.frame_size)
@@ -304,33 +304,20 @@ class G1Env:
             return jnp.zeros(n)
         return jnp.asarray(self._noise_scale) * jax.random.uniform(rng, (n,), minval=-1.0, maxval=1.0)
 
-    def _critic_obs(self, state: State, crit) -> jax.Array:
-        view, cmd, get = crit
-        bodies = critic_body_features(view, cmd, get, self.anchor_key)
-        contact = (self._geom_lowest_z(state.data) < 0.01).astype(jnp.float32)
-        r = state.rand
-        rand = jnp.concatenate([r.friction[None], jnp.mean(r.kp_scale)[None], jnp.mean(r.kd_scale)[None],
-                                r.torso_com])
-        out = jnp.concatenate([state.critic_hist.reshape(-1), bodies, contact, rand,
-                               self._critic_extra(state, view, cmd, get)])
+    def _critic_obs(self, state: State, inputs: dict) -> jax.Array:
+        """The clean history frames, then the privileged extras, each from its producer."""
+        extras = self.layout.critic_extras_from({**inputs, **self._critic_inputs(state)})
+        out = jnp.concatenate([state.critic_hist.reshape(-1), extras])
         assert out.shape == (self.layout.critic_size,), (out.shape, self.layout.critic_layout)
         return out
 
-    def _critic_extra(self, state: State, view, cmd, get):
-        """`obs.REGIME_AND_TIMER_FEATURES` (17) = base lin vel (pelvis frame) 3, root height 1, command anchor pos in anchor frame 3,
-        get-up anchor pos in anchor frame 3, regime one-hot (3 regimes), transition alpha 1, recovery error
-        timer 1, get-up phase 1, command phase 1."""
-        a = self.anchor_key
-        base_lin = M.quat_rotate_inv(view["root_quat"], view["root_lin_vel"])
-        cmd_pos = M.quat_rotate_inv(view["quat"][a], cmd["pos"][a] - view["pos"][a])
-        get_pos = M.quat_rotate_inv(view["quat"][a], get["pos"][a] - view["pos"][a])
-        onehot = jax.nn.one_hot(state.regime, len(REGIME_NAMES))
-        alpha = self._alpha(state)[None]
-        err = (state.err_steps * self.dt / self.cfg.regime.recovery_timeout_s)[None]
-        get_phase = (state.get_frame / jnp.maximum(self.get.lengths[state.get_clip] - 1, 1))[None]
-        cmd_phase = (state.cmd_frame / jnp.maximum(self.cmd.lengths[state.cmd_clip] - 1, 1))[None]
-        return jnp.concatenate([base_lin, view["root_pos"][2:3], cmd_pos, get_pos, onehot, alpha, err,
-                                get_phase, cmd_phase]).astype(jnp.float32)
+    def _critic_inputs(self, state: State) -> dict:
+        """What the critic-extra producers read beyond the frame inputs (`features.regime_and_timers` ...)."""
+        return dict(
+            geom_lowest_z=self._geom_lowest_z(state.data), rand=state.rand, regime=state.regime,
+            alpha=self._alpha(state), recovery_error_timer=state.err_steps * self.dt / self.cfg.regime.recovery_timeout_s,
+            getup_phase=state.get_frame / jnp.maximum(self.get.lengths[state.get_clip] - 1, 1),
+            command_phase=state.cmd_frame / jnp.maximum(self.cmd.lengths[state.cmd_clip] - 1, 1))
 
     def _transition_alpha(self, trans_steps):
         """alpha_t of the transition: 0 -> 1 linearly over `transition_seconds`."""

@@ -2,9 +2,11 @@
 evaluator and the renderer (same code for MJX and MuJoCo state arrays).
 
   robot view          key-body world poses / velocities and the root / joint state (`robot_view`)
-  actor blocks        command (ref joint pos / vel, ref anchor orientation 6D) and proprio
-                      (ang vel, projected gravity, joint pos - default, joint vel, last action);
-                      the layout is `obs.ObsLayout`
+  block producers     one function per observation block, named by the block in `obs.make_layout`
+                      (the layout builds the frames and the critic extras from them): command /
+                      get-up (`RefFeature`: ref joint pos / vel, ref anchor orientation 6D), proprio
+                      (ang vel, projected gravity, joint pos - default, joint vel, last action),
+                      critic extras (key bodies, floor contact, randomization, regime and timers)
   critic body block   key bodies x 36 features in the robot anchor frame (`obs.KEY_BODY_FEATURES`)
   geom extent         robot collision geoms' radius / capsule half-length and their lowest point
                       (floor contact features, reset lift above the floor, evaluator falls)
@@ -12,12 +14,15 @@ evaluator and the renderer (same code for MJX and MuJoCo state arrays).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from stablemimic_jax import math as M
+from stablemimic_jax.envs.regimes import REGIME_NAMES
 
 
 def robot_geom_extent(m: mujoco.MjModel, floor_name: str = "floor"):
@@ -48,20 +53,6 @@ def robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, key_body_ids, root_bo
                 root_lin_vel=qvel[:3], root_ang_vel_b=qvel[3:6], joint_pos=qpos[7:], joint_vel=qvel[6:])
 
 
-def command_features(ref: dict, view: dict, anchor: int) -> jax.Array:
-    """Command block (64 for the G1) = ref joint pos J, ref joint vel J, ref anchor orientation in the
-    robot anchor frame (6D)."""
-    rel = M.quat_mul(M.quat_conj(view["quat"][anchor]), ref["quat"][anchor])
-    return jnp.concatenate([ref["joint_pos"], ref["joint_vel"], M.rot6d(rel)])
-
-
-def proprio_features(view: dict, last_action, default_pos) -> jax.Array:
-    """Proprio block (93 for the G1) = base ang vel 3, projected gravity 3, joint pos - default J,
-    joint vel J, last action J."""
-    return jnp.concatenate([view["root_ang_vel_b"], M.projected_gravity(view["root_quat"]),
-                            view["joint_pos"] - default_pos, view["joint_vel"], last_action])
-
-
 def critic_body_features(view: dict, cmd: dict, get: dict, anchor: int) -> jax.Array:
     """Key bodies x 36 features in the robot anchor frame (`obs.KEY_BODY_FEATURES`)."""
     qa = view["quat"][anchor]
@@ -72,3 +63,76 @@ def critic_body_features(view: dict, cmd: dict, get: dict, anchor: int) -> jax.A
              to_a(cmd["pos"] - pa), ori(cmd["quat"]), to_a(cmd["lin_vel"]),
              to_a(get["pos"] - pa), ori(get["quat"])]
     return jnp.concatenate(feats, axis=-1).reshape(-1)
+
+
+# ====================================================================== block producers
+# Each observation block of `obs.make_layout` names its producer: a function of the step's
+# observation inputs ``x`` (a dict), returning the block's vector. The frame inputs (env and
+# evaluator): ``view`` (`robot_view`), ``command`` and ``getup`` (reference frames: joint_pos,
+# joint_vel, quat, pos, lin_vel per key body), ``anchor`` (key index), ``last_action``,
+# ``default_joint_pos``. The critic extras (env only) also read ``geom_lowest_z``, ``rand``
+# (`randomization.Randomization`), ``regime``, ``alpha``, ``recovery_error_timer``,
+# ``getup_phase``, ``command_phase``.
+FLOOR_CONTACT_M = 0.01  # a collision geom this close to the floor counts as touching it
+
+
+@dataclasses.dataclass(frozen=True)
+class RefFeature:
+    """A reference block: ``feature`` of the reference ``source`` ("command" or "getup")."""
+
+    source: str
+    feature: str  # "joint_pos", "joint_vel" or "anchor_ori_6d" (in the robot anchor frame)
+
+    def __call__(self, x: dict) -> jax.Array:
+        ref = x[self.source]
+        if self.feature == "anchor_ori_6d":
+            a = x["anchor"]
+            return M.rot6d(M.quat_mul(M.quat_conj(x["view"]["quat"][a]), ref["quat"][a]))
+        return ref[self.feature]
+
+
+def base_ang_vel(x: dict) -> jax.Array:
+    return x["view"]["root_ang_vel_b"]
+
+
+def projected_gravity(x: dict) -> jax.Array:
+    return M.projected_gravity(x["view"]["root_quat"])
+
+
+def joint_pos_rel(x: dict) -> jax.Array:
+    return x["view"]["joint_pos"] - x["default_joint_pos"]
+
+
+def joint_vel(x: dict) -> jax.Array:
+    return x["view"]["joint_vel"]
+
+
+def last_action(x: dict) -> jax.Array:
+    return x["last_action"]
+
+
+def key_bodies(x: dict) -> jax.Array:
+    return critic_body_features(x["view"], x["command"], x["getup"], x["anchor"])
+
+
+def floor_contact(x: dict) -> jax.Array:
+    return (x["geom_lowest_z"] < FLOOR_CONTACT_M).astype(jnp.float32)
+
+
+def randomization(x: dict) -> jax.Array:
+    r = x["rand"]
+    return jnp.concatenate([r.friction[None], jnp.mean(r.kp_scale)[None], jnp.mean(r.kd_scale)[None], r.torso_com])
+
+
+def regime_and_timers(x: dict) -> jax.Array:
+    """`obs.REGIME_AND_TIMER_FEATURES` = base lin vel (pelvis frame) 3, root height 1, command
+    anchor pos in the anchor frame 3, get-up anchor pos in the anchor frame 3, regime one-hot,
+    transition alpha 1, recovery error timer 1, get-up phase 1, command phase 1."""
+    view, a = x["view"], x["anchor"]
+    base_lin = M.quat_rotate_inv(view["root_quat"], view["root_lin_vel"])
+    cmd_pos = M.quat_rotate_inv(view["quat"][a], x["command"]["pos"][a] - view["pos"][a])
+    get_pos = M.quat_rotate_inv(view["quat"][a], x["getup"]["pos"][a] - view["pos"][a])
+    onehot = jax.nn.one_hot(x["regime"], len(REGIME_NAMES))
+    return jnp.concatenate([base_lin, view["root_pos"][2:3], cmd_pos, get_pos, onehot, x["alpha"][None],
+                            x["recovery_error_timer"][None], x["getup_phase"][None],
+                            x["command_phase"][None]]).astype(jnp.float32)

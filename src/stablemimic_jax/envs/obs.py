@@ -8,6 +8,10 @@ actor sees a frame with its ``actor=False`` blocks (the hidden get-up reference)
 blocks of every frame (the proprio); the critic sees the clean frames with every block filled,
 then the ``history=False`` blocks (privileged extras).
 
+Each block names its producer (``Block.produce``, a function of `features`): the frame and the
+critic extras are built from the table (`ObsLayout.frame_from`, `ObsLayout.critic_extras_from`),
+so a block's place and its content cannot drift apart.
+
 For the G1 (29 joints, 14 key bodies, 17 collision geoms) with a history of 4:
 frame 221 = command 64 + get-up 64 + proprio 93; actor 884, gate 372, critic 1428.
 """
@@ -15,10 +19,12 @@ frame 221 = command 64 + get-up 64 + proprio 93; actor 884, gate 372, critic 142
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from functools import cached_property
 
 import numpy as np
 
+from stablemimic_jax.envs import features as F
 from stablemimic_jax.envs.regimes import REGIME_NAMES
 from stablemimic_jax.robots.spec import RobotSpec
 
@@ -40,6 +46,7 @@ class Block:
     name: str
     size: int
     group: str                  # "command" / "getup" / "proprio" (frame blocks) or "critic"
+    produce: Callable           # fills the block from the observation inputs (`features` producers)
     noise: str | None = None    # NoiseConfig field with the uniform noise half-width (actor only)
     actor: bool = True          # filled in the actor's frame (False: zeros there)
     gate: bool = False          # part of the gate input
@@ -61,6 +68,9 @@ class ObsLayout:
         names = [b.name for b in self.blocks]
         if len(set(names)) != len(names):
             raise ValueError(f"duplicate observation block names: {names}")
+        missing = [b.name for b in self.blocks if not callable(b.produce)]
+        if missing:
+            raise ValueError(f"observation blocks without a producer: {missing}")
 
     # ------------------------------------------------------------------ frame
     @cached_property
@@ -102,14 +112,19 @@ class ObsLayout:
             start += b.size
         raise KeyError(f"no frame block {name!r}")
 
-    def frame(self, groups: dict):
-        """One frame from its group vectors (``{"command": ..., "getup": ..., "proprio": ...}``)."""
+    def frame_from(self, inputs: dict, actor: bool = False):
+        """One frame, each block filled by its producer from ``inputs`` (see `features`);
+        ``actor=True``: the actor's hidden blocks are zeros (not produced)."""
         import jax.numpy as jnp
 
-        out = jnp.concatenate([groups[g] for g in self.groups])
-        if out.shape[-1] != self.frame_size:
-            raise ValueError(f"frame of size {out.shape[-1]}, the layout's is {self.frame_size}")
-        return out
+        return jnp.concatenate([jnp.zeros(b.size) if actor and not b.actor else _produce(b, inputs)
+                                for b in self.frame_blocks])
+
+    def critic_extras_from(self, inputs: dict):
+        """The critic's privileged extras (the ``history=False`` blocks, table order)."""
+        import jax.numpy as jnp
+
+        return jnp.concatenate([_produce(b, inputs) for b in self.critic_extra_blocks])
 
     def noise_scale(self, noise_cfg) -> np.ndarray:
         """(frame_size,) uniform-noise half-widths of the actor frame (0 where no noise)."""
@@ -191,12 +206,21 @@ class ObsLayout:
         return out
 
 
+def _produce(b: Block, inputs: dict):
+    out = b.produce(inputs)
+    if out.shape != (b.size,):
+        raise ValueError(f"observation block {b.name!r}: its producer gave shape {out.shape}, the layout says ({b.size},)")
+    return out
+
+
 def _reference_blocks(prefix: str, group: str, j: int, actor: bool, ori_noise: str | None) -> tuple[Block, ...]:
     return (
-        Block(f"{prefix}joint_pos", j, group, actor=actor, label="ref joint pos", unit="rad"),
-        Block(f"{prefix}joint_vel", j, group, actor=actor, label="ref joint vel", unit="rad/s"),
-        Block(f"{prefix}anchor_ori_6d_in_robot_anchor_frame", 6, group, noise=ori_noise, actor=actor,
-              label="ref anchor orientation (6D)",
+        Block(f"{prefix}joint_pos", j, group, F.RefFeature(group, "joint_pos"), actor=actor, label="ref joint pos",
+              unit="rad"),
+        Block(f"{prefix}joint_vel", j, group, F.RefFeature(group, "joint_vel"), actor=actor, label="ref joint vel",
+              unit="rad/s"),
+        Block(f"{prefix}anchor_ori_6d_in_robot_anchor_frame", 6, group, F.RefFeature(group, "anchor_ori_6d"),
+              noise=ori_noise, actor=actor, label="ref anchor orientation (6D)",
               note="first two columns of R(q_robot_torso^-1 q_ref_torso), row-major"),
     )
 
@@ -211,20 +235,22 @@ def make_layout(robot: RobotSpec | None = None, history: int = 4) -> ObsLayout:
     blocks = (
         *_reference_blocks("ref_", "command", j, True, "anchor_ori"),
         *_reference_blocks("getup_", "getup", j, False, None),
-        Block("base_ang_vel_body", 3, "proprio", noise="ang_vel", gate=True, label="base ang vel", unit="rad/s",
-              note="pelvis frame (qvel[3:6])"),
-        Block("projected_gravity", 3, "proprio", noise="gravity", gate=True, label="projected gravity",
-              note="world (0,0,-1) in the pelvis frame"),
-        Block("joint_pos_minus_default", j, "proprio", noise="joint_pos", gate=True, label="joint pos", unit="rad"),
-        Block("joint_vel", j, "proprio", noise="joint_vel", gate=True, label="joint vel", unit="rad/s"),
-        Block("last_action", j, "proprio", gate=True, label="last action",
+        Block("base_ang_vel_body", 3, "proprio", F.base_ang_vel, noise="ang_vel", gate=True, label="base ang vel",
+              unit="rad/s", note="pelvis frame (qvel[3:6])"),
+        Block("projected_gravity", 3, "proprio", F.projected_gravity, noise="gravity", gate=True,
+              label="projected gravity", note="world (0,0,-1) in the pelvis frame"),
+        Block("joint_pos_minus_default", j, "proprio", F.joint_pos_rel, noise="joint_pos", gate=True,
+              label="joint pos", unit="rad"),
+        Block("joint_vel", j, "proprio", F.joint_vel, noise="joint_vel", gate=True, label="joint vel", unit="rad/s"),
+        Block("last_action", j, "proprio", F.last_action, gate=True, label="last action",
               note="previous raw action (policy output)"),
         # critic-only extras (privileged, uncorrupted)
-        Block("key_bodies", k * KEY_BODY_FEATURES, "critic", actor=False, history=False),
-        Block("floor_contact", g, "critic", actor=False, history=False,
+        Block("key_bodies", k * KEY_BODY_FEATURES, "critic", F.key_bodies, actor=False, history=False),
+        Block("floor_contact", g, "critic", F.floor_contact, actor=False, history=False,
               note="each robot collision geom within 1 cm of the floor"),
-        Block("randomization", RANDOMIZATION_FEATURES, "critic", actor=False, history=False),
-        Block("regime_and_timers", REGIME_AND_TIMER_FEATURES, "critic", actor=False, history=False),
+        Block("randomization", RANDOMIZATION_FEATURES, "critic", F.randomization, actor=False, history=False),
+        Block("regime_and_timers", REGIME_AND_TIMER_FEATURES, "critic", F.regime_and_timers, actor=False,
+              history=False),
     )
     return ObsLayout(blocks, history, j)
 

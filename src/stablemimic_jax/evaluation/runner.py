@@ -10,7 +10,7 @@ Closed loop (``Runner``), matched to training (``env.G1Env`` with ``EnvConfig().
   config); joint targets ``default + ACTION_SCALE * a`` (the runner adds no clip of its own);
 * after the 4 ``mj_step`` calls, ``mj_kinematics``, ``mj_comPos``, ``mj_comVel`` (as
   ``physics.positions_and_velocities``) and the observation frame from the env's own pure functions
-  (``features.robot_view``, ``features.command_features``, ``features.proprio_features``), jitted once;
+  (``features.robot_view`` and the layout's block producers, ``obs.ObsLayout.frame_from``), jitted once;
 * frame ``[command 64 | get-up 64 zeros | proprio 93]``, a history of the policy's length
   (``policy.layout``: 4 frames by default, ``env.history`` of the checkpoint / ``policy.json``'s
   ``observation.history``) oldest first, at start filled with the first frame repeated (as
@@ -397,15 +397,12 @@ def make_frame_fn(key_body_ids: np.ndarray, root_body: int, robot: RobotSpec = R
     kb = np.asarray(key_body_ids)
     default = jnp.asarray(robot.default_joint_pos)
     anchor = robot.anchor_key
-    hidden = {g: jnp.zeros(layout.group_size(g)) for g in layout.groups
-              if not any(b.actor for b in layout.frame_blocks if b.group == g)}
 
     @jax.jit
     def frame_fn(qpos, qvel, xpos, xquat, cvel, subtree_com, ref_jp, ref_jv, ref_quat, last_action):
         view = F.robot_view(qpos, qvel, xpos, xquat, cvel, subtree_com, kb, root_body)
         ref = {"joint_pos": ref_jp, "joint_vel": ref_jv, "quat": ref_quat}
-        groups = {"command": F.command_features(ref, view, anchor),
-                  "proprio": F.proprio_features(view, last_action, default), **hidden}
-        return layout.frame(groups), view["lin_vel"]
+        inputs = dict(view=view, command=ref, anchor=anchor, last_action=last_action, default_joint_pos=default)
+        return layout.frame_from(inputs, actor=True), view["lin_vel"]
 
     return frame_fn
