@@ -287,3 +287,37 @@ def test_nonfinite_update_is_skipped(small_trainer):
     assert float(metrics["guard/nonfinite_update"]) == 1.0
     jax.tree.map(np.testing.assert_array_equal, before, jax.tree.map(np.asarray, ts.params))
     assert int(ts.iteration) == 1
+
+
+# ----------------------------------------------------------------------------- the termination table
+def _term_ctx(dz_anchor=0.0, dz_ee=0.0, tilt=0.0):
+    """A standing 3-body robot (anchor 0, end-effectors 1, 2) and a command moved by the given
+    amounts: the anchor up by ``dz_anchor``, the end-effectors up by ``dz_ee``, the anchor tilted
+    by ``tilt`` rad about x."""
+    from stablemimic_jax.envs import terminations as T
+
+    pos = jnp.array([[0.0, 0.0, 0.8], [0.2, 0.0, 0.1], [-0.2, 0.0, 0.1]])
+    quat = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0]), (3, 1))
+    view = dict(pos=pos, quat=quat)
+    cmd_pos = pos + jnp.array([[0.0, 0.0, dz_anchor], [0.0, 0.0, dz_ee], [0.0, 0.0, dz_ee]])
+    cmd_quat = quat.at[0].set(jnp.array([jnp.cos(tilt / 2), jnp.sin(tilt / 2), 0.0, 0.0]))
+    return T.TerminationContext(view=view, cmd=dict(pos=cmd_pos, quat=cmd_quat), anchor=0, ee_keys=(1, 2))
+
+
+def test_each_termination_fires_past_its_threshold_only():
+    from stablemimic_jax.config import RegimeConfig
+    from stablemimic_jax.envs import terminations as T
+
+    rg = RegimeConfig()
+    assert T.TERMINATION_CAUSES[:len(T.TRACKING_TERMS)] == T.TRACKING_TERMS == tuple(
+        t.name for t in T.termination_terms(rg))
+    cases = {"tracking_anchor_height": dict(dz_anchor=0.3), "tracking_ee_height": dict(dz_ee=0.3),
+             "tracking_anchor_ori": dict(tilt=1.6)}
+    assert set(cases) == set(T.TRACKING_TERMS)
+    assert not any(bool(v) for v in T.evaluate(_term_ctx(), rg).values())
+    for name, kw in cases.items():
+        ends = T.evaluate(_term_ctx(**kw), rg)
+        assert {n for n, v in ends.items() if bool(v)} == {name}, (name, ends)
+    # the threshold comes from the config: raised past the error, the term no longer fires
+    high = dataclasses.replace(rg, anchor_height_error=0.35)
+    assert not bool(T.evaluate(_term_ctx(dz_anchor=0.3), high)["tracking_anchor_height"])

@@ -40,23 +40,21 @@ from flax import struct
 from mujoco import mjx
 
 from stablemimic_jax.robots import g1
-from stablemimic_jax import math as M
 from stablemimic_jax.envs import obs as O
 from stablemimic_jax.sim import physics as P
 from stablemimic_jax.envs import rewards as R
+from stablemimic_jax.envs import terminations as T
 from stablemimic_jax.config import EnvConfig
 from stablemimic_jax.envs.features import lowest_geom_z, robot_geom_extent, robot_view
-from stablemimic_jax.envs.kernels import KERNEL_TERMS, pose_similarity, relative_ref_positions, tracking_kernel
+from stablemimic_jax.envs.kernels import KERNEL_TERMS, pose_similarity, tracking_kernel
 from stablemimic_jax.motion.library import MotionLibrary, ReferenceFrame
 from stablemimic_jax.envs.regimes import RECOVERY, REGIME_NAMES, TRACKING, TRANSITION  # noqa: F401  (re-exported)
 from stablemimic_jax.envs.randomization import Randomization, perturbed_qpos_qvel, randomized_model, sample_randomization
 from stablemimic_jax.robots.spec import RobotSpec
 from stablemimic_jax.envs.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
+from stablemimic_jax.envs.terminations import TERMINATION_CAUSES  # noqa: F401  (re-exported)
 
-# Why an episode ended (counted per rollout by the trainer). Tracking failures by cause are
-# BeyondMimic's three terminations; a step can carry several tracking causes at once.
-TERMINATION_CAUSES = ("tracking_anchor_height", "tracking_anchor_ori", "tracking_ee_height",
-                      "recovery_timeout", "recovery_success", "time_out", "nonfinite")
+# Why an episode ended (counted per rollout by the trainer): `terminations.TERMINATION_CAUSES`.
 
 # Observation layout of the G1 with the default history (the env's own is `G1Env.layout`):
 # per history frame [command | get-up slots | proprio], oldest frame first; see `obs.py`.
@@ -409,15 +407,10 @@ class G1Env:
         trans_done = in_trans & (trans_steps * self.dt >= cfg.regime.transition_seconds)
         new_regime = jnp.where(recovered, TRANSITION, jnp.where(trans_done, TRACKING, regime)).astype(jnp.int32)
 
-        a = self.anchor_key
-        rel_ref = relative_ref_positions(view, cmd, a)
-        rg = cfg.regime
-        bad_h = jnp.abs(cmd["pos"][a, 2] - view["pos"][a, 2]) > rg.anchor_height_error
-        g_ref = M.projected_gravity(cmd["quat"][a])[2]
-        g_rob = M.projected_gravity(view["quat"][a])[2]
-        bad_ori = jnp.abs(g_ref - g_rob) > rg.anchor_gravity_error
-        bad_ee = jnp.any(jnp.abs(rel_ref[self.ee_keys, 2] - view["pos"][self.ee_keys, 2]) > rg.ee_height_error)
-        tracking_failed = in_track & (bad_h | bad_ori | bad_ee)
+        # the tracking termination table (`terminations.py`), in the tracking regime only
+        ends = T.evaluate(T.TerminationContext(view=view, cmd=cmd, anchor=self.anchor_key, ee_keys=self.ee_keys),
+                          cfg.regime)
+        tracking_failed = in_track & jnp.any(jnp.stack(list(ends.values())))
         nan = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
         failed = tracking_failed | recovery_failed | nan
         steps = state.steps + 1
@@ -425,8 +418,8 @@ class G1Env:
         done = failed | timeout
         truncation = timeout & ~failed
         return dict(err_steps=err_steps, recovery_failed=recovery_failed, recovered=recovered, new_align=new_align,
-                    trans_steps=trans_steps, new_regime=new_regime, in_track=in_track, bad_h=bad_h,
-                    bad_ori=bad_ori, bad_ee=bad_ee, tracking_failed=tracking_failed, nan=nan, failed=failed,
+                    trans_steps=trans_steps, new_regime=new_regime, in_track=in_track, tracking_ends=ends,
+                    tracking_failed=tracking_failed, nan=nan, failed=failed,
                     steps=steps, done=done, truncation=truncation)
 
     def _rewards(self, state: State, data, action, kern: dict, reg: dict):
@@ -455,8 +448,8 @@ class G1Env:
                           critic_hist=jnp.concatenate([state.critic_hist[1:], frame_c[None]]))
         nxt = nxt.replace(critic_obs=self._critic_obs(nxt, crit))
         in_track, nan = reg["in_track"], reg["nan"]
-        causes = dict(tracking_anchor_height=in_track & reg["bad_h"], tracking_anchor_ori=in_track & reg["bad_ori"],
-                      tracking_ee_height=in_track & reg["bad_ee"], recovery_timeout=reg["recovery_failed"] & ~nan,
+        causes = dict(**{n: in_track & v for n, v in reg["tracking_ends"].items()},
+                      recovery_timeout=reg["recovery_failed"] & ~nan,
                       recovery_success=reg["recovered"], time_out=reg["truncation"], nonfinite=nan)
         # Failure-adaptive sampler: the phase bin this step is in (get-up bins while recovering,
         # command bins otherwise), so a failure is credited to the bin where it happened.
