@@ -194,3 +194,12 @@ def test_src_reads_nothing_from_experiments():
         for node in ast.walk(tree):
             if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
                 assert "experiments/" not in node.value and node.value != "experiments", (path, node.value)
+
+
+def test_only_the_robot_registry_names_the_g1():
+    """Outside ``robots/`` the G1 is reached through a RobotSpec (``robots.get_robot``, the
+    config's ``env.robot``), never by importing its module."""
+    modules = _modules()
+    bad = [n for n, p in modules.items() if not n.startswith("stablemimic_jax.robots")
+           and "stablemimic_jax.robots.g1" in _imports(p, modules)]
+    assert not bad, bad

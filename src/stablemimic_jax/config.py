@@ -171,6 +171,7 @@ class EnvConfig:
     history: int = 4
     action_clip: float = 5.0       # actions are clipped to +-action_clip before use (train, export, eval)
     physics_impl: str = "jax"      # MJX implementation of the training env: "jax" or "warp" (physics.py)
+    robot: str = "g1_29dof"        # the robot's RobotSpec name (robots.get_robot); older configs: the G1
     rewards: RewardConfig = field(default_factory=RewardConfig)
     reset: ResetConfig = field(default_factory=ResetConfig)
     regime: RegimeConfig = field(default_factory=RegimeConfig)

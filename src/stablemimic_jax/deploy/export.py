@@ -42,7 +42,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import DEFAULT_ROBOT, get_robot
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.envs.obs import LAYOUT, ObsLayout, make_layout
 from stablemimic_jax.robots.spec import RobotSpec
@@ -63,8 +63,10 @@ def deploy_clips(cfg: Any) -> tuple[float, float]:
 
 def deploy_layout(cfg: Any, robot: RobotSpec | None = None) -> ObsLayout:
     """The observation layout a ``TrainConfig`` trained with (``obs.make_layout(robot,
-    cfg.env.history)``; configs without ``env.history`` get the default 4)."""
-    return make_layout(robot, int(getattr(getattr(cfg, "env", None), "history", LAYOUT.history)))
+    cfg.env.history)``, the robot the config names; configs without ``env.history`` get the default 4)."""
+    env = getattr(cfg, "env", None)
+    robot = robot or get_robot(getattr(env, "robot", DEFAULT_ROBOT))
+    return make_layout(robot, int(getattr(env, "history", LAYOUT.history)))
 
 
 def check_clip(name: str, value: float) -> float:
@@ -219,10 +221,10 @@ def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: floa
 
 def policy_metadata(kind: str, gate_tau: float = 1.0, onnx_file: str | None = None,
                     obs_clip: float = OBS_CLIP, action_clip: float = ACTION_CLIP,
-                    robot: RobotSpec = g1.SPEC, layout: ObsLayout = LAYOUT) -> dict:
+                    robot: RobotSpec | None = None, layout: ObsLayout = LAYOUT) -> dict:
     """Everything a deployment needs besides the network: joints, PD, rates, observation layout
-    (all from ``robot`` and ``layout``)."""
-    L, r = layout, robot
+    (all from ``robot``, default the G1, and ``layout``)."""
+    L, r = layout, robot or get_robot()
     return {
         "format": "stablemimic_policy/1",
         "onnx": onnx_file,

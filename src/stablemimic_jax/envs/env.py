@@ -1,6 +1,6 @@
 """The StableMimic G1 environment: pure-functional MJX, one env per call, vmapped by callers.
 
-The robot is a `robot.RobotSpec` (default `g1.SPEC`), the observation an `obs.ObsLayout`
+The robot is a `robots.RobotSpec` (default the config's ``env.robot``, `robots.get_robot`), the observation an `obs.ObsLayout`
 (`obs.make_layout(robot, config.history)`), the physics `physics` (MJX, `EnvConfig.physics_impl`).
 
 Step order (`step`, one named phase each, as mjlab documents its step order):
@@ -39,7 +39,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import get_robot
 from stablemimic_jax.envs import obs as O
 from stablemimic_jax.sim import physics as P
 from stablemimic_jax.envs import rewards as R
@@ -111,9 +111,10 @@ class G1Env:
     """Pure-functional G1 environment. `reset(rng, sampler)` / `step(state, action, sampler)`."""
 
     def __init__(self, command: MotionLibrary, getup: MotionLibrary, config: EnvConfig = EnvConfig(),
-                 mj_model: mujoco.MjModel | None = None, robot: RobotSpec = g1.SPEC):
+                 mj_model: mujoco.MjModel | None = None, robot: RobotSpec | None = None):
         """The MJX implementation ("jax" / "warp") is ``config.physics_impl``."""
         self.cfg = config
+        robot = robot or get_robot(config.robot)
         self.robot = robot
         self.layout = O.make_layout(robot, config.history)
         self.mj_model = mj_model or robot.mj_model()

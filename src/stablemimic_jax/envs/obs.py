@@ -228,9 +228,9 @@ def _reference_blocks(prefix: str, group: str, j: int, actor: bool, ori_noise: s
 def make_layout(robot: RobotSpec | None = None, history: int = 4) -> ObsLayout:
     """The StableMimic observation table for ``robot`` (default the G1) and a history length."""
     if robot is None:
-        from stablemimic_jax.robots import g1
+        from stablemimic_jax.robots import get_robot
 
-        robot = g1.SPEC
+        robot = get_robot()
     j, k, g = robot.num_joints, robot.num_key_bodies, robot.num_collision_geoms
     blocks = (
         *_reference_blocks("ref_", "command", j, True, "anchor_ori"),

@@ -105,8 +105,11 @@ class ZeroPolicy:
     kind = "zero"
     name = "zero"
 
+    def __init__(self, robot=None):
+        self.num_joints = (robot or ROBOT).num_joints
+
     def __call__(self, obs: np.ndarray):
-        return np.zeros((len(obs), ROBOT.num_joints), np.float32), None
+        return np.zeros((len(obs), self.num_joints), np.float32), None
 
 
 def _is_checkpoint_dir(p: Path) -> bool:

@@ -33,7 +33,7 @@ import numpy as np
 
 from stablemimic_jax import math as M
 from stablemimic_jax import paths
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import get_robot
 from stablemimic_jax.config import ResetConfig
 from stablemimic_jax.motion.library import ReferenceFrame
 from stablemimic_jax.robots.spec import RobotSpec
@@ -42,7 +42,7 @@ REPO = paths.REPO_ROOT
 DEFAULT_MOTIONS = Path(paths.DEFAULT_MOTIONS[0])
 DISTURBANCES_FILE = Path(__file__).with_name("disturbances.json")  # package data (`write_disturbances` makes it)
 
-ROBOT = g1.SPEC  # the robot of the protocol (the Runner takes another)
+ROBOT = get_robot()  # the protocol's robot, the paper's G1 (the Runner takes another)
 DT = ROBOT.control_dt
 SIM_DT = ROBOT.sim_dt
 N_SUBSTEPS = ROBOT.n_substeps

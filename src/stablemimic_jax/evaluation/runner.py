@@ -151,9 +151,10 @@ class Runner:
         """Robot at reference frame ``frame`` (as ``G1Env.reset`` without perturbation)."""
         d = self.data
         mujoco.mj_resetData(self.model, d)
-        q = ref.key_quat[frame, ROOT].astype(np.float64)
+        root = self.robot.root_key
+        q = ref.key_quat[frame, root].astype(np.float64)
         q /= np.linalg.norm(q)
-        d.qpos[:3] = ref.key_pos[frame, ROOT]
+        d.qpos[:3] = ref.key_pos[frame, root]
         d.qpos[3:7] = q
         d.qpos[7:] = np.clip(ref.joint_pos[frame], self.joint_lo, self.joint_hi)
         d.qvel[:3] = ref.root_lin_vel[frame]

@@ -47,7 +47,7 @@ import optax
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import get_robot
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.state import GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
 from stablemimic_jax.config import TrainConfig, check_choice, validate_config
@@ -152,17 +152,19 @@ class _Compiled:
 
 
 # ====================================================================== motions / trainer
-def load_libraries(cfg: TrainConfig, robot: RobotSpec = g1.SPEC):
-    """Command and get-up MotionLibrary (the robot's key bodies only). Raises MotionFormatError on
-    bad files."""
+def load_libraries(cfg: TrainConfig, robot: RobotSpec | None = None):
+    """Command and get-up MotionLibrary (the robot's key bodies only; default the config's
+    ``env.robot``). Raises MotionFormatError on bad files."""
     from stablemimic_jax.motion.getup_segments import segment_getups
     from stablemimic_jax.motion.library import MotionLibrary, load_motions
     from stablemimic_jax.motion.io import MOTION_ARRAYS
 
+    robot = robot or get_robot(cfg.env.robot)
+
     def lib(paths, segment=False):
         motions = load_motions(list(paths))
         if segment:  # each segment its own clip (clip_frames then truncates the segments)
-            motions, _ = segment_getups(motions)
+            motions, _ = segment_getups(motions, robot)
         if cfg.clip_frames:
             motions = [{k: (v[:cfg.clip_frames] if k in MOTION_ARRAYS else v) for k, v in m.items()}
                        for m in motions]
@@ -174,8 +176,9 @@ def load_libraries(cfg: TrainConfig, robot: RobotSpec = g1.SPEC):
 class Trainer:
     """Env, networks, optimizer and the compiled rollout / update / train_step of one config."""
 
-    def __init__(self, cfg: TrainConfig, command=None, getup=None, robot: RobotSpec = g1.SPEC):
+    def __init__(self, cfg: TrainConfig, command=None, getup=None, robot: RobotSpec | None = None):
         validate_config(cfg)
+        robot = robot or get_robot(cfg.env.robot)
         from stablemimic_jax.envs.env import G1Env  # heavy import (mujoco / mjx)
 
         self.cfg = cfg

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 
 from stablemimic_jax import math as M
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import RobotSpec, get_robot
 from stablemimic_jax.motion.io import CSV_FPS, MOTION_FPS, Motion, check_frames, model_info
 
 
@@ -34,16 +34,18 @@ def num_output_frames(num_input: int, fps_in: float = CSV_FPS, fps_out: float = 
 
 
 def convert(csv_array: np.ndarray, fps_in: float = CSV_FPS, fps_out: float = MOTION_FPS,
-            name: str = "motion") -> Motion:
+            name: str = "motion", robot: RobotSpec | None = None) -> Motion:
     """Resample a (T, 36) CSV-layout array to ``fps_out`` and compute FK and velocities.
 
     Output times are t = k / fps_out for every k with t <= (T-1) / fps_in. Root position and joints
     are linearly interpolated, the root rotation slerped (CSV quaternions are x, y, z, w). Body
-    poses come from ``mujoco.mj_kinematics`` on the G1 scene, for all bodies but the world.
+    poses come from ``mujoco.mj_kinematics`` on the robot's scene (default the G1), for all bodies
+    but the world.
     Returns a motion dict (see the module docstring).
     """
+    robot = robot or get_robot()
     arr = np.asarray(csv_array, dtype=np.float64)
-    check_frames(arr, name)
+    check_frames(arr, name, robot)
     if not (fps_in > 0 and fps_out > 0):
         raise ValueError(f"{name}: fps must be positive, got fps_in={fps_in}, fps_out={fps_out}")
     num_in = arr.shape[0]
@@ -60,7 +62,7 @@ def convert(csv_array: np.ndarray, fps_in: float = CSV_FPS, fps_out: float = MOT
     root_pos = lin[:, 0:3]
     joint_pos = lin[:, 7:]
 
-    info = model_info()
+    info = model_info(robot)
     model = info.model
     data = mujoco.MjData(model)
     qpos = np.tile(model.qpos0, (n, 1))
@@ -86,7 +88,7 @@ def convert(csv_array: np.ndarray, fps_in: float = CSV_FPS, fps_out: float = MOT
         "body_quat_w": body_quat.astype(f32),
         "body_lin_vel_w": np.gradient(body_pos, dt, axis=0).astype(f32),
         "body_ang_vel_w": _angular_velocity(body_quat, dt).astype(f32),
-        "joint_names": np.array(g1.JOINT_NAMES),
+        "joint_names": np.array(robot.joint_names),
         "body_names": np.array(info.body_names),
         "clip_name": name,
     }

@@ -4,8 +4,8 @@
 LAFAN1 ``fallAndGetUp*`` clips last 102-168 s and hold 12-33 falls each; a recovery episode that
 follows a whole clip runs into new falls and its terminal target (the clip's last frame) lies
 minutes away. They are cut into *fall-to-stand segments*, each its own clip whose last frame is a
-stable standing pose. On one motion at its fps, with the pelvis (``g1.ROOT_BODY``) height ``h``,
-the torso (``g1.ANCHOR_BODY``) up-axis and forward-axis z components and the pelvis horizontal
+stable standing pose. On one motion at its fps, with the pelvis (``RobotSpec.root_body``) height ``h``,
+the torso (``RobotSpec.anchor_body``) up-axis and forward-axis z components and the pelvis horizontal
 speed (numbers: the ``SEGMENT_*`` constants below)::
 
     down      h < 0.45 m                                                  (fallen / on the floor)
@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import RobotSpec, get_robot
 from stablemimic_jax.motion.io import MOTION_ARRAYS, Motion, MotionFormatError, validate_motion
 
 # The segmentation rule (module docstring), one constant per number.
@@ -88,10 +88,12 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
 
 
-def _segment_signals(m: Motion) -> dict[str, np.ndarray]:
-    """Per-frame pelvis height, torso up/forward-axis z, pelvis horizontal speed (validated m)."""
+def _segment_signals(m: Motion, robot: RobotSpec | None = None) -> dict[str, np.ndarray]:
+    """Per-frame pelvis height, torso up/forward-axis z, pelvis horizontal speed (validated m);
+    pelvis and torso are the robot's root and anchor bodies (default the G1)."""
+    robot = robot or get_robot()
     names = [str(n) for n in m["body_names"]]
-    pelvis, torso = names.index(g1.ROOT_BODY), names.index(g1.ANCHOR_BODY)
+    pelvis, torso = names.index(robot.root_body), names.index(robot.anchor_body)
     w, x, y, z = np.moveaxis(m["body_quat_w"][:, torso].astype(np.float64), -1, 0)
     return {
         "height": m["body_pos_w"][:, pelvis, 2].astype(np.float64),
@@ -110,23 +112,23 @@ def _segment_kind(height: float, forward_z: float) -> str:
     return "other"
 
 
-def _validated(motion: Mapping[str, Any]) -> Motion:
+def _validated(motion: Mapping[str, Any], robot: RobotSpec | None = None) -> Motion:
     if not isinstance(motion, Mapping):
         raise MotionFormatError(f"expected a motion dict, got {type(motion).__name__}")
     name = str(motion.get("clip_name", "motion"))
-    return validate_motion(motion, f"motion {name!r}", name)
+    return validate_motion(motion, f"motion {name!r}", name, robot=robot)
 
 
-def find_getup_segments(motion: Mapping[str, Any]) -> list[GetupSegment]:
+def find_getup_segments(motion: Mapping[str, Any], robot: RobotSpec | None = None) -> list[GetupSegment]:
     """Fall-to-stand segments of one get-up motion dict, in time order (rule: module docstring).
 
     Segments are non-overlapping, inside the clip, start on a down frame and end on a standing
     frame of a stable stand; those outside [SEGMENT_MIN_S, SEGMENT_MAX_S] are dropped. Raises
     :class:`MotionFormatError` for a malformed motion (naming the field).
     """
-    m = _validated(motion)
+    m = _validated(motion, robot)
     fps = float(m["fps"][0])
-    sig = _segment_signals(m)
+    sig = _segment_signals(m, robot)
     h, up_z, fwd_z = sig["height"], sig["up_z"], sig["forward_z"]
     num = len(h)
     hold = max(1, int(round(SEGMENT_STAND_HOLD_S * fps)))
@@ -175,7 +177,8 @@ def cut_segment(motion: Mapping[str, Any], segment: GetupSegment) -> Motion:
             "clip_name": segment.name}
 
 
-def segment_getups(motions: Sequence[Mapping[str, Any]]) -> tuple[list[Motion], list[GetupSegment]]:
+def segment_getups(motions: Sequence[Mapping[str, Any]], robot: RobotSpec | None = None
+                   ) -> tuple[list[Motion], list[GetupSegment]]:
     """Replace each get-up motion by its fall-to-stand segments.
 
     Returns (segment motion dicts, their :class:`GetupSegment` metadata), aligned, in input and
@@ -188,8 +191,8 @@ def segment_getups(motions: Sequence[Mapping[str, Any]]) -> tuple[list[Motion], 
     out: list[Motion] = []
     metas: list[GetupSegment] = []
     for motion in motions:
-        m = _validated(motion)
-        segs = find_getup_segments(m)
+        m = _validated(motion, robot)
+        segs = find_getup_segments(m, robot)
         if not segs:
             raise MotionFormatError(
                 f"get-up motion {m['clip_name']!r}: no fall-to-stand segment (pelvis below "

@@ -40,13 +40,12 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import get_robot
 from stablemimic_jax.robots.spec import RobotSpec
 
 PathLike = str | os.PathLike[str]
 Motion = dict[str, Any]
 
-CSV_COLUMNS = 7 + g1.NUM_JOINTS  # 36: root pos (3) + root quat xyzw (4) + the G1's 29 joints
 CSV_FPS = 30.0
 MOTION_FPS = 50.0
 QUAT_NORM_TOL = 0.05
@@ -71,19 +70,29 @@ class _ModelInfo:
     joint_range: np.ndarray       # (29, 2)
 
 
-@functools.lru_cache(maxsize=1)
-def model_info() -> _ModelInfo:
-    model = mujoco.MjModel.from_xml_path(str(g1.scene_xml()))
+def csv_columns(robot: RobotSpec | None = None) -> int:
+    """Columns of the robot's CSV layout: root pos (3) + root quat xyzw (4) + its joints (36 for the G1)."""
+    return 7 + (robot or get_robot()).num_joints
+
+
+def model_info(robot: RobotSpec | None = None) -> _ModelInfo:
+    """The robot's scene model (default the G1) with its root and joint addresses (cached per spec)."""
+    return _model_info(robot or get_robot())
+
+
+@functools.lru_cache(maxsize=8)
+def _model_info(robot: RobotSpec) -> _ModelInfo:
+    model = robot.mj_model()
     body_names = tuple(
         mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, model.nbody))
-    root_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, g1.ROOT_BODY)
+    root_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.root_body)
     root_joint = model.body_jntadr[root_body]
     if root_joint < 0 or model.jnt_type[root_joint] != mujoco.mjtJoint.mjJNT_FREE:
-        raise RuntimeError(f"{g1.scene_xml()}: body {g1.ROOT_BODY!r} has no free joint")
-    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in g1.JOINT_NAMES]
-    missing = [n for n, i in zip(g1.JOINT_NAMES, ids) if i < 0]
+        raise RuntimeError(f"{robot.name}: body {robot.root_body!r} has no free joint")
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in robot.joint_names]
+    missing = [n for n, i in zip(robot.joint_names, ids) if i < 0]
     if missing:
-        raise RuntimeError(f"{g1.scene_xml()}: joints missing from the model: {missing}")
+        raise RuntimeError(f"{robot.name}: joints missing from the model: {missing}")
     return _ModelInfo(
         model=model,
         body_names=body_names,
@@ -96,24 +105,19 @@ def model_info() -> _ModelInfo:
 def model_body_names(robot: RobotSpec | None = None) -> tuple[str, ...]:
     """All bodies of the robot's scene (default the G1) except the world, in model order (the
     motion body axis)."""
-    if robot is None or robot is g1.SPEC:
-        return model_info().body_names
-    return _robot_body_names(robot)
-
-
-@functools.lru_cache(maxsize=8)
-def _robot_body_names(robot: RobotSpec) -> tuple[str, ...]:
-    m = robot.mj_model()
-    return tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, m.nbody))
+    return model_info(robot).body_names
 
 
 # ----------------------------------------------------------------------------- CSV
 
-def check_frames(arr: np.ndarray, source: str) -> None:
-    """Validate a (T, 36) CSV-layout array; rows/columns in messages are 1-based."""
-    if arr.ndim != 2 or arr.shape[1] != CSV_COLUMNS:
+def check_frames(arr: np.ndarray, source: str, robot: RobotSpec | None = None) -> None:
+    """Validate a (T, 7 + J) CSV-layout array of ``robot`` (default the G1: 36 columns); rows /
+    columns in messages are 1-based."""
+    robot = robot or get_robot()
+    cols = csv_columns(robot)
+    if arr.ndim != 2 or arr.shape[1] != cols:
         raise MotionFormatError(
-            f"{source}: expected an array of shape (T, {CSV_COLUMNS}), got {arr.shape}")
+            f"{source}: expected an array of shape (T, {cols}), got {arr.shape}")
     if arr.shape[0] < 2:
         raise MotionFormatError(
             f"{source}: {arr.shape[0]} frame(s); a motion needs at least 2")
@@ -129,20 +133,20 @@ def check_frames(arr: np.ndarray, source: str) -> None:
         raise MotionFormatError(
             f"{source}: row {r + 1}, columns 4-7: root quaternion (x, y, z, w) has norm "
             f"{norm[r]:.4f}, expected 1 (within {QUAT_NORM_TOL})")
-    rng = model_info().joint_range
+    rng = model_info(robot).joint_range
     joints = arr[:, 7:]
     excess = np.maximum(rng[:, 0] - joints, joints - rng[:, 1])
     bad = np.argwhere(excess > JOINT_RANGE_SLACK)
     if len(bad):
         r, j = bad[0]
         raise MotionFormatError(
-            f"{source}: row {r + 1}, column {j + 8} ({g1.JOINT_NAMES[j]}): {joints[r, j]:.4f} rad "
+            f"{source}: row {r + 1}, column {j + 8} ({robot.joint_names[j]}): {joints[r, j]:.4f} rad "
             f"is more than {JOINT_RANGE_SLACK} rad outside the joint range "
             f"[{rng[j, 0]:.4f}, {rng[j, 1]:.4f}]")
 
 
-def load_csv(path: PathLike) -> np.ndarray:
-    """Read a LAFAN1 G1 CSV into a float64 array of shape (T, 36).
+def load_csv(path: PathLike, robot: RobotSpec | None = None) -> np.ndarray:
+    """Read a LAFAN1 G1 CSV (or ``robot``'s CSV layout) into a float64 array of shape (T, 36).
 
     Raises :class:`MotionFormatError` (naming the file and the 1-based row/column) for a missing
     or empty file, a wrong column count, a header or other non-numeric cell, NaN/Inf, a root
@@ -159,15 +163,17 @@ def load_csv(path: PathLike) -> np.ndarray:
         raise MotionFormatError(f"{path}: not a text CSV file ({e.reason})") from None
     while lines and not lines[-1].strip():
         lines.pop()
+    robot = robot or get_robot()
+    cols = csv_columns(robot)
     if not lines:
-        raise MotionFormatError(f"{path}: file is empty, expected rows of {CSV_COLUMNS} numbers")
+        raise MotionFormatError(f"{path}: file is empty, expected rows of {cols} numbers")
     rows: list[list[float]] = []
     for r, line in enumerate(lines, start=1):
         cells = line.split(",")
-        if len(cells) != CSV_COLUMNS:
+        if len(cells) != cols:
             raise MotionFormatError(
-                f"{path}: row {r}: expected {CSV_COLUMNS} comma-separated columns (root pos x,y,z; "
-                f"root quat x,y,z,w; {g1.NUM_JOINTS} joint angles), got {len(cells)}")
+                f"{path}: row {r}: expected {cols} comma-separated columns (root pos x,y,z; "
+                f"root quat x,y,z,w; {robot.num_joints} joint angles), got {len(cells)}")
         try:
             rows.append([float(c) for c in cells])
         except ValueError:
@@ -177,7 +183,7 @@ def load_csv(path: PathLike) -> np.ndarray:
                 f"{path}: row {r}, column {c + 1}: expected a number, got {cells[c]!r}{hint}"
             ) from None
     arr = np.asarray(rows, dtype=np.float64)
-    check_frames(arr, str(path))
+    check_frames(arr, str(path), robot)
     return arr
 
 
@@ -223,7 +229,7 @@ def validate_motion(data: Mapping[str, Any], source: str, default_name: str,
                      robot: RobotSpec | None = None) -> Motion:
     """Check fields and shapes, reorder joints/bodies to the model by name, return a motion dict
     (``robot``: whose joints and bodies, default the G1)."""
-    joint_names = (robot or g1.SPEC).joint_names
+    joint_names = (robot or get_robot()).joint_names
     missing = [k for k in ("fps", *MOTION_ARRAYS) if k not in data]
     if missing:
         raise MotionFormatError(
@@ -256,7 +262,7 @@ def validate_motion(data: Mapping[str, Any], source: str, default_name: str,
     elif num_joints != len(joint_names):
         raise MotionFormatError(
             f"{source}: field 'joint_pos' has {num_joints} joints and no joint_names; "
-            f"expected {len(joint_names)} in g1.JOINT_NAMES order")
+            f"expected {len(joint_names)} in the robot's joint order")
     bp = arrays["body_pos_w"]
     if bp.ndim != 3 or bp.shape[0] != num_frames or bp.shape[2] != 3:
         raise MotionFormatError(

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from stablemimic_jax.robots import g1
+from stablemimic_jax.robots import get_robot
 from stablemimic_jax.motion.io import (BODY_WIDTH, MOTION_ARRAYS, PathLike, open_npz, split_library,
                                        validate_motion, find_csvs, model_body_names)
 from stablemimic_jax.robots.spec import RobotSpec
@@ -128,7 +128,7 @@ class MotionLibrary:
         joints and bodies (default the G1; a motion with ``joint_names`` is reordered to it)."""
         if not motions:
             raise ValueError("MotionLibrary needs at least one motion")
-        spec = robot or g1.SPEC
+        spec = robot or get_robot()
         clips = [validate_motion(m, f"motion {i} ({m.get('clip_name', '?')})", f"clip{i}", spec)
                  for i, m in enumerate(motions)]
         fps = {float(c["fps"][0]) for c in clips}

@@ -105,7 +105,9 @@ def _deployable_shapes(cfg) -> dict:
     from stablemimic_jax.learning import networks as N
     from stablemimic_jax.envs import obs as O
 
-    layout = O.make_layout(history=cfg.env.history)
+    from stablemimic_jax.robots import get_robot
+
+    layout = O.make_layout(get_robot(cfg.env.robot), history=cfg.env.history)
     nets = N.make_networks(cfg.actor, gate_tau=cfg.ppo.gate_tau, init_std=cfg.ppo.init_std, layout=layout)
     return {"params": jax.eval_shape(nets.init, jax.random.PRNGKey(0)),
             "normalizer": jax.eval_shape(lambda: N.init_normalizer_params(

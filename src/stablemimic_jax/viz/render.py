@@ -52,10 +52,10 @@ from typing import Any  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from stablemimic_jax.robots import g1  # noqa: E402
+from stablemimic_jax.robots import get_robot  # noqa: E402
 from stablemimic_jax.robots.spec import RobotSpec  # noqa: E402
 
-ROBOT = g1.SPEC  # the robot drawn by default (functions take another)
+ROBOT = get_robot()  # the robot drawn by default, the G1 (functions take another)
 GHOST_RGBA = (0.30, 0.90, 0.45, 0.35)
 PUSH_RGBA = (0.95, 0.20, 0.15, 1.0)
 DEFAULT_CAMERA = dict(distance=3.2, elevation=-12.0, azimuth=135.0, lookat_z=0.55)
