@@ -346,6 +346,39 @@ def _error(msg: object) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Parse, check every input (before any output exists), run the protocols, write the outputs."""
+    args = _parse(argv)
+    from stablemimic_jax.evaluation import runner as ev
+
+    args.disturbances = args.disturbances or ev.DISTURBANCES_FILE
+    t0 = time.perf_counter()
+    try:
+        form, resolved, info, refs = _check_inputs(args, ev)
+    except (OSError, RuntimeError, ValueError) as e:
+        return _error(e)
+    if form == "onnx" and (info["obs_clip"] is None or info["action_clip"] is None):
+        print(f"warning: {resolved} has no observation and/or action Clip node (exported before clipping); "
+              "evaluated as it is", file=sys.stderr)
+    out: Path = args.out.resolve()
+    for sub in ("per_trial", "trajectories", "plots"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    policy_spec = str(Path(resolved).resolve()) if form != "builtin" else resolved
+    summary = _summary_head(args, ev, form, policy_spec, info, refs)
+    figs: dict = {}
+    try:
+        if args.protocol in ("tracking", "all"):
+            summary["tracking"] = tracking(args, policy_spec, refs, out)
+            figs.update(summary["tracking"].pop("figures"))
+        if args.protocol in ("recovery", "all"):
+            summary["recovery"] = recovery(args, policy_spec, refs, out)
+            figs.update(summary["recovery"].pop("figures"))
+    except (OSError, RuntimeError, ValueError) as e:
+        return _error(e)
+    _write_outputs(summary, figs, out, t0)
+    return 0
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True,
                    help=".onnx, policy folder (one *.onnx), run dir / checkpoint, zero, random-moe, random-mlp")
@@ -362,75 +395,63 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="recovery: live command (default) or held at the push onset")
     p.add_argument("--disturbances", type=Path, default=None, help="default the package's evaluation/disturbances.json")
     p.add_argument("--name", default=None, help="policy name in the tables")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
 
-    from stablemimic_jax.evaluation import runner as ev
 
-    args.disturbances = args.disturbances or ev.DISTURBANCES_FILE
-    t0 = time.perf_counter()
-    # Everything that can be wrong with the inputs is checked before any output folder exists.
-    try:
-        form, resolved = ev.resolve_policy(args.policy)
-        policy = ev.load_policy(args.policy)  # checks the file; workers load their own copy
-        info = ev.describe_policy(policy)
-        args.policy_name = args.name or getattr(policy, "name", str(args.policy))
-        del policy
-        if args.out is None:
-            if not (form == "onnx" and Path(args.policy).is_dir()):
-                raise ValueError("--out is required (only a policy folder has a default output, POLICY_DIR/eval/)")
-            args.out = Path(args.policy) / "eval"
-        if args.protocol in ("recovery", "all") and args.max_seconds is not None \
-                and args.max_seconds - ev.PUSH_ONSET_S <= ev.PUSH_DURATION_S:
-            raise ValueError(f"--max-seconds must exceed the push onset {ev.PUSH_ONSET_S:g} s + the push duration "
-                             f"{ev.PUSH_DURATION_S:g} s")
-        refs = ev.load_references(args.motions)
-    except (OSError, RuntimeError, ValueError) as e:
-        return _error(e)
-    if form == "onnx" and (info["obs_clip"] is None or info["action_clip"] is None):
-        print(f"warning: {resolved} has no observation and/or action Clip node (exported before clipping); "
-              "evaluated as it is", file=sys.stderr)
-    out: Path = args.out.resolve()
-    for sub in ("per_trial", "trajectories", "plots"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    policy_spec = str(Path(resolved).resolve()) if form != "builtin" else resolved
-    summary = {"policy": str(args.policy), "policy_file": policy_spec if form != "builtin" else None,
-               "policy_name": args.policy_name, "policy_info": info, "protocol": args.protocol,
-               "motions": ev.resolve_motion_paths(args.motions), "clips": [r.name for r in refs],
-               "definitions": {
-                   "control_dt": ev.DT, "physics_dt": ev.SIM_DT, "substeps": ev.N_SUBSTEPS, "actions": "deterministic mean",
-                   "deployed_actor": "the ONNX graph as it is (normalized obs clipped to +-obs_clip, action mean "
-                                     "to +-action_clip); a checkpoint gets the clips of its config",
-                   "init_interval_s": ev.INIT_SECONDS, "push_onset_s_after_start": ev.PUSH_ONSET_S,
-                   "push_duration_s": ev.PUSH_DURATION_S, "horizon_s_after_onset": ev.HORIZON_S,
-                   "fall": f"pelvis height < {ev.FALL_HEIGHT} m or pelvis tilt > {ev.FALL_TILT_DEG} deg",
-                   "success": (f"after the fall and after the push, {ev.RECOVER_WINDOW_S} s (consecutive frames) "
-                               f"with pelvis height >= {ev.RECOVER_HEIGHT_FRACTION} x command pelvis height and "
-                               f"MPBPE (B = 14) < {ev.RECOVER_MPBPE_MM} mm, within the horizon; no policy/command "
-                               "reset; all trials in the denominator"),
-                   "post_fall_window_s": ev.POST_FALL_S,
-                   "post_fall_window": (f"the {ev.WINDOW_STEPS} control steps after the first fallen frame; P95 "
-                                        "over the pooled samples of all trials with a complete window; limb path "
-                                        "summed over the 4 limbs; energy, displacement: means over those trials"),
-                   "mpbpe": "mm, mean over B = 14 key bodies (pelvis included, zero error by construction), "
-                            "pelvis-relative in each pelvis's yaw frame; mpbpe_13: over the 13 non-pelvis bodies",
-                   "accel": "mm/frame^2, B = 14 as mpbpe; accel_13: the 13 non-pelvis bodies",
-                   "divergence": (f"non-finite policy output, MuJoCo warning {'/'.join(ev.MUJOCO_BAD_WARNINGS)}, "
-                                  f"|qacc| > {ev.DIVERGE_QACC:g}, a body > {ev.DIVERGE_DISTANCE_M:g} m from its "
-                                  f"start, a joint > {ev.DIVERGE_JOINT_RAD:g} rad outside its range: the rollout "
-                                  "stops, counts as a failure, no metrics, out of the means"),
-                   "command": args.command, "max_seconds": args.max_seconds},
-               "paper_reported": {"source": ev.PAPER_SOURCE, "rows": ev.PAPER_ROWS},
-               "workers": args.workers or os.cpu_count()}
-    figs: dict = {}
-    try:
-        if args.protocol in ("tracking", "all"):
-            summary["tracking"] = tracking(args, policy_spec, refs, out)
-            figs.update(summary["tracking"].pop("figures"))
-        if args.protocol in ("recovery", "all"):
-            summary["recovery"] = recovery(args, policy_spec, refs, out)
-            figs.update(summary["recovery"].pop("figures"))
-    except (OSError, RuntimeError, ValueError) as e:
-        return _error(e)
+def _check_inputs(args: argparse.Namespace, ev):
+    """``(policy form, resolved spec, policy info, references)``; sets ``args.policy_name`` and the
+    default ``args.out``. Everything that can be wrong with the inputs is checked here, before any
+    output folder exists (OSError / RuntimeError / ValueError)."""
+    form, resolved = ev.resolve_policy(args.policy)
+    policy = ev.load_policy(args.policy)  # checks the file; workers load their own copy
+    info = ev.describe_policy(policy)
+    args.policy_name = args.name or getattr(policy, "name", str(args.policy))
+    del policy
+    if args.out is None:
+        if not (form == "onnx" and Path(args.policy).is_dir()):
+            raise ValueError("--out is required (only a policy folder has a default output, POLICY_DIR/eval/)")
+        args.out = Path(args.policy) / "eval"
+    if args.protocol in ("recovery", "all") and args.max_seconds is not None \
+            and args.max_seconds - ev.PUSH_ONSET_S <= ev.PUSH_DURATION_S:
+        raise ValueError(f"--max-seconds must exceed the push onset {ev.PUSH_ONSET_S:g} s + the push duration "
+                         f"{ev.PUSH_DURATION_S:g} s")
+    return form, resolved, info, ev.load_references(args.motions)
+
+
+def _summary_head(args: argparse.Namespace, ev, form: str, policy_spec: str, info: dict, refs) -> dict:
+    """``summary.json`` before the results: the policy, the motions and every definition used."""
+    return {"policy": str(args.policy), "policy_file": policy_spec if form != "builtin" else None,
+            "policy_name": args.policy_name, "policy_info": info, "protocol": args.protocol,
+            "motions": ev.resolve_motion_paths(args.motions), "clips": [r.name for r in refs],
+            "definitions": {
+                "control_dt": ev.DT, "physics_dt": ev.SIM_DT, "substeps": ev.N_SUBSTEPS, "actions": "deterministic mean",
+                "deployed_actor": "the ONNX graph as it is (normalized obs clipped to +-obs_clip, action mean "
+                                  "to +-action_clip); a checkpoint gets the clips of its config",
+                "init_interval_s": ev.INIT_SECONDS, "push_onset_s_after_start": ev.PUSH_ONSET_S,
+                "push_duration_s": ev.PUSH_DURATION_S, "horizon_s_after_onset": ev.HORIZON_S,
+                "fall": f"pelvis height < {ev.FALL_HEIGHT} m or pelvis tilt > {ev.FALL_TILT_DEG} deg",
+                "success": (f"after the fall and after the push, {ev.RECOVER_WINDOW_S} s (consecutive frames) "
+                            f"with pelvis height >= {ev.RECOVER_HEIGHT_FRACTION} x command pelvis height and "
+                            f"MPBPE (B = 14) < {ev.RECOVER_MPBPE_MM} mm, within the horizon; no policy/command "
+                            "reset; all trials in the denominator"),
+                "post_fall_window_s": ev.POST_FALL_S,
+                "post_fall_window": (f"the {ev.WINDOW_STEPS} control steps after the first fallen frame; P95 "
+                                     "over the pooled samples of all trials with a complete window; limb path "
+                                     "summed over the 4 limbs; energy, displacement: means over those trials"),
+                "mpbpe": "mm, mean over B = 14 key bodies (pelvis included, zero error by construction), "
+                         "pelvis-relative in each pelvis's yaw frame; mpbpe_13: over the 13 non-pelvis bodies",
+                "accel": "mm/frame^2, B = 14 as mpbpe; accel_13: the 13 non-pelvis bodies",
+                "divergence": (f"non-finite policy output, MuJoCo warning {'/'.join(ev.MUJOCO_BAD_WARNINGS)}, "
+                               f"|qacc| > {ev.DIVERGE_QACC:g}, a body > {ev.DIVERGE_DISTANCE_M:g} m from its "
+                               f"start, a joint > {ev.DIVERGE_JOINT_RAD:g} rad outside its range: the rollout "
+                               "stops, counts as a failure, no metrics, out of the means"),
+                "command": args.command, "max_seconds": args.max_seconds},
+            "paper_reported": {"source": ev.PAPER_SOURCE, "rows": ev.PAPER_ROWS},
+            "workers": args.workers or os.cpu_count()}
+
+
+def _write_outputs(summary: dict, figs: dict, out: Path, t0: float) -> None:
+    """``summary.json``, ``figures.json``, the plots; the tables and any divergence on the console."""
     n_div = sum(summary[k]["diverged"] for k in ("tracking", "recovery") if k in summary)
     n_all = len(summary.get("tracking", {}).get("clips", [])) + len(summary.get("recovery", {}).get("trials", []))
     summary["diverged"] = n_div
@@ -448,7 +469,6 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"counted as failures, left out of the means; reasons in per_trial/"
               + (f", MuJoCo's log {log}" if log.exists() else "") + ")", file=sys.stderr)
     print(f"wrote {out} in {summary['wall_s']:.1f} s")
-    return 0
 
 
 if __name__ == "__main__":

@@ -337,8 +337,25 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
     clipping.
     """
     default = make_layout(robot)
-    frame = default.frame_size
     path = Path(path)
+    g = _load_checked_graph(path)
+    dims = _check_input(g, path, default)
+    history = dims[1] // default.frame_size
+    outs, kind = _check_outputs(g, path, default)
+    obs_clip, act_clip = _graph_clips(g, path)
+    meta_path = Path(metadata) if metadata is not None else path.with_suffix(".json")
+    meta = None
+    if metadata is not None or meta_path.is_file():
+        meta = _read_metadata(meta_path)
+        _check_metadata(meta, meta_path, path, robot, default.frame_size, dims, history, outs, kind,
+                        obs_clip, act_clip)
+    return {"kind": kind, "obs_clip": obs_clip, "action_clip": act_clip, "layout": make_layout(robot, history),
+            "metadata": meta, "metadata_path": str(meta_path) if meta is not None else None}
+
+
+# inspect_onnx phases --------------------------------------------------------
+def _load_checked_graph(path: Path):
+    """The graph of a file that parses as ONNX and passes ``onnx.checker``."""
     if not path.is_file():
         raise PolicyFileError(f"{path}: ONNX policy not found")
     try:
@@ -346,7 +363,12 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
         onnx.checker.check_model(model)
     except Exception as e:  # noqa: BLE001 (protobuf / checker errors have many types)
         raise PolicyFileError(f"{path}: not a valid ONNX model ({type(e).__name__}: {_one_line(e)})") from None
-    g = model.graph
+    return model.graph
+
+
+def _check_input(g, path: Path, default: ObsLayout) -> list:
+    """The dims of the one float input ``obs`` [batch, h x frame]."""
+    frame = default.frame_size
     init_names = {t.name for t in g.initializer}
     inputs = [i for i in g.input if i.name not in init_names]
     if len(inputs) != 1 or inputs[0].name != "obs":
@@ -359,7 +381,11 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
         raise PolicyFileError(f"{path}: input 'obs' must be float32 [batch, {default.actor_size}] "
                               f"({default.history} history frames x {frame}; history h: [batch, h x {frame}]), got "
                               f"{TensorProto.DataType.Name(obs.type.tensor_type.elem_type)} {dims}")
-    history = dims[1] // frame
+    return dims
+
+
+def _check_outputs(g, path: Path, default: ObsLayout) -> tuple[dict, str]:
+    """``({name: dims}, actor kind)``: ``action_mean`` (+ ``gate_weights`` for a MoE)."""
     outs = {o.name: _dims(o) for o in g.output}
     if set(outs) not in ({"action_mean"}, {"action_mean", "gate_weights"}):
         raise PolicyFileError(f"{path}: outputs {sorted(outs)}; expected 'action_mean' (+ 'gate_weights' for a "
@@ -368,7 +394,11 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
     for name, d in outs.items():
         if len(d) != 2 or d[1] != want[name]:
             raise PolicyFileError(f"{path}: output {name!r} must be [batch, {want[name]}], got {d}")
-    kind = "moe" if "gate_weights" in outs else "mlp"
+    return outs, "moe" if "gate_weights" in outs else "mlp"
+
+
+def _graph_clips(g, path: Path) -> tuple[float | None, float | None]:
+    """The graph's observation and action ``Clip`` bounds (None where it has none)."""
     obs_b, act_b = _clip_bounds(g, OBS_CLIPPED), _clip_bounds(g, "action_mean")
     obs_clip = act_clip = None
     for name, bounds in (("obs", obs_b), ("action", act_b)):
@@ -378,38 +408,42 @@ def inspect_onnx(path: str | os.PathLike, metadata: str | os.PathLike | None = N
         obs_clip = obs_b[1]
     if act_b is not None:
         act_clip = act_b[1]
+    return obs_clip, act_clip
 
-    meta_path = Path(metadata) if metadata is not None else path.with_suffix(".json")
-    meta = None
-    if metadata is not None or meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as e:
-            raise PolicyFileError(f"{meta_path}: unreadable policy metadata ({_one_line(e)})") from None
-        if not isinstance(meta, dict):
-            raise PolicyFileError(f"{meta_path}: policy metadata is not a JSON object")
-        m_hist, want_obs = _metadata_history(meta, meta_path, robot, frame)
-        want_obs = dims[1] if want_obs is None else want_obs
-        m_obs = (meta.get("inputs") or {}).get("obs")
-        if not (isinstance(m_obs, list) and len(m_obs) == 2 and m_obs[1] == want_obs):
-            raise PolicyFileError(f"{meta_path}: inputs.obs is {m_obs!r}, expected ['batch', {want_obs}]")
-        if m_obs[1] != dims[1]:
-            raise PolicyFileError(f"{path}: input [batch, {dims[1]}] is {history} history frames x {frame}, but "
-                                  f"{meta_path.name} records observation.history {m_hist} (inputs.obs {m_obs})")
-        m_outs = meta.get("outputs")
-        if not isinstance(m_outs, dict) or set(m_outs) != set(outs):
-            raise PolicyFileError(f"{path}: outputs {sorted(outs)} disagree with {meta_path.name} "
-                                  f"{sorted(m_outs) if isinstance(m_outs, dict) else m_outs!r}")
-        if meta.get("actor_kind") not in (None, kind):
-            raise PolicyFileError(f"{path}: a {kind} graph, but {meta_path.name} says actor_kind "
-                                  f"{meta.get('actor_kind')!r}")
-        for key, graph_value in (("obs_clip", obs_clip), ("action_clip", act_clip)):
-            if key in meta and meta[key] is not None and (graph_value is None
-                                                          or abs(float(meta[key]) - graph_value) > 1e-6):
-                raise PolicyFileError(f"{path}: {meta_path.name} records {key} {meta[key]} but the graph's "
-                                      f"Clip is {graph_value}")
-    return {"kind": kind, "obs_clip": obs_clip, "action_clip": act_clip, "layout": make_layout(robot, history),
-            "metadata": meta, "metadata_path": str(meta_path) if meta is not None else None}
+
+def _read_metadata(meta_path: Path) -> dict:
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as e:
+        raise PolicyFileError(f"{meta_path}: unreadable policy metadata ({_one_line(e)})") from None
+    if not isinstance(meta, dict):
+        raise PolicyFileError(f"{meta_path}: policy metadata is not a JSON object")
+    return meta
+
+
+def _check_metadata(meta: dict, meta_path: Path, path: Path, robot: RobotSpec | None, frame: int, dims: list,
+                    history: int, outs: dict, kind: str, obs_clip, act_clip) -> None:
+    """The policy JSON agrees with the graph: observation size, outputs, actor kind, clips."""
+    m_hist, want_obs = _metadata_history(meta, meta_path, robot, frame)
+    want_obs = dims[1] if want_obs is None else want_obs
+    m_obs = (meta.get("inputs") or {}).get("obs")
+    if not (isinstance(m_obs, list) and len(m_obs) == 2 and m_obs[1] == want_obs):
+        raise PolicyFileError(f"{meta_path}: inputs.obs is {m_obs!r}, expected ['batch', {want_obs}]")
+    if m_obs[1] != dims[1]:
+        raise PolicyFileError(f"{path}: input [batch, {dims[1]}] is {history} history frames x {frame}, but "
+                              f"{meta_path.name} records observation.history {m_hist} (inputs.obs {m_obs})")
+    m_outs = meta.get("outputs")
+    if not isinstance(m_outs, dict) or set(m_outs) != set(outs):
+        raise PolicyFileError(f"{path}: outputs {sorted(outs)} disagree with {meta_path.name} "
+                              f"{sorted(m_outs) if isinstance(m_outs, dict) else m_outs!r}")
+    if meta.get("actor_kind") not in (None, kind):
+        raise PolicyFileError(f"{path}: a {kind} graph, but {meta_path.name} says actor_kind "
+                              f"{meta.get('actor_kind')!r}")
+    for key, graph_value in (("obs_clip", obs_clip), ("action_clip", act_clip)):
+        if key in meta and meta[key] is not None and (graph_value is None
+                                                      or abs(float(meta[key]) - graph_value) > 1e-6):
+            raise PolicyFileError(f"{path}: {meta_path.name} records {key} {meta[key]} but the graph's "
+                                  f"Clip is {graph_value}")
 
 
 def _metadata_history(meta: dict, meta_path: Path, robot: RobotSpec | None, frame: int

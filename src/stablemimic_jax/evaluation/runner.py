@@ -230,15 +230,42 @@ class Runner:
         (module docstring) in the step that would have produced ``frame``: the rollout stops
         there and every array holds only the frames (steps, substeps) before it.
         """
-        m, d = self.model, self.data
-        T = ref.length
+        d = self.data
         self.set_state(ref, start)
         x0 = d.xpos.copy()
-        nj, nk = self.robot.num_joints, self.robot.num_key_bodies
-        last = np.zeros(nj, np.float32)
+        last = np.zeros(self.robot.num_joints, np.float32)
         fr, lin = self.frame(ref, start, last)
         hist = np.tile(fr, (self.layout.history, 1))
-        nsub = self.n_substeps
+        rec = self._empty_record(steps, record_state)
+        self._record_frame(rec, 0, start, lin)
+        force = np.zeros(3)
+        why = None
+        k = 0
+        for k in range(steps):
+            mean, gate = self.policy(hist.reshape(1, -1))
+            a, why = self._checked_action(mean)
+            if why is not None:
+                break
+            target = self.default + self.scale * a
+            force, why = self._physics_step(k, target, push, force, rec, x0)
+            if why is not None:
+                break
+            cmd, held = self._command_frame(ref, start, k, hold_from)
+            fr, lin = self.frame(ref, cmd, a, held=held)
+            hist = np.concatenate([hist[1:], fr[None]])
+            rec["action"][k] = a
+            rec["target"][k] = target
+            if gate is not None:
+                rec["gate"][k] = np.asarray(gate).reshape(-1)
+            self._record_frame(rec, k + 1, cmd, lin)
+        rec["divergence"] = None
+        if why is not None:  # frames 0..k are valid; step k (-> frame k+1) is not
+            self._cut_at_divergence(rec, k + 1, why)
+        return rec
+
+    # rollout phases ------------------------------------------------------
+    def _empty_record(self, steps: int, record_state: bool) -> dict[str, Any]:
+        nj, nk, nsub = self.robot.num_joints, self.robot.num_key_bodies, self.n_substeps
         rec: dict[str, Any] = {
             "key_pos": np.zeros((steps + 1, nk, 3), np.float32), "key_lin_vel": np.zeros((steps + 1, nk, 3), np.float32),
             "root_pos": np.zeros((steps + 1, 3)), "root_quat": np.zeros((steps + 1, 4)),
@@ -249,73 +276,72 @@ class Runner:
             "tau": np.zeros((steps * nsub, nj), np.float32), "qdot": np.zeros((steps * nsub, nj), np.float32),
         }
         if record_state:
-            rec["qpos"] = np.zeros((steps + 1, m.nq))
-            rec["qvel"] = np.zeros((steps + 1, m.nv))
+            rec["qpos"] = np.zeros((steps + 1, self.model.nq))
+            rec["qvel"] = np.zeros((steps + 1, self.model.nv))
+        return rec
 
-        def record(k, cmd, lin):
-            rec["key_pos"][k] = d.xpos[self.key_body_ids]
-            rec["key_lin_vel"][k] = lin
-            rec["root_pos"][k] = d.qpos[:3]
-            rec["root_quat"][k] = d.qpos[3:7]
-            rec["joint_pos"][k] = d.qpos[7:]
-            rec["joint_vel"][k] = d.qvel[6:]
-            rec["cmd_frame"][k] = cmd
-            if record_state:
-                rec["qpos"][k] = d.qpos
-                rec["qvel"][k] = d.qvel
+    def _record_frame(self, rec: dict, k: int, cmd: int, lin) -> None:
+        d = self.data
+        rec["key_pos"][k] = d.xpos[self.key_body_ids]
+        rec["key_lin_vel"][k] = lin
+        rec["root_pos"][k] = d.qpos[:3]
+        rec["root_quat"][k] = d.qpos[3:7]
+        rec["joint_pos"][k] = d.qpos[7:]
+        rec["joint_vel"][k] = d.qvel[6:]
+        rec["cmd_frame"][k] = cmd
+        if "qpos" in rec:
+            rec["qpos"][k] = d.qpos
+            rec["qvel"][k] = d.qvel
 
-        record(0, start, lin)
-        force = np.zeros(3)
-        why = None
-        k = 0
-        for k in range(steps):
-            mean, gate = self.policy(hist.reshape(1, -1))
-            a = np.asarray(mean, np.float32).reshape(-1)
-            if a.shape != (nj,) or not np.all(np.isfinite(a)):
-                why = (f"non-finite policy output ({int(np.sum(~np.isfinite(a)))} of {a.size} entries)"
+    def _checked_action(self, mean) -> tuple[np.ndarray, str | None]:
+        """The policy's action, or the divergence reason for a malformed / non-finite one."""
+        nj = self.robot.num_joints
+        a = np.asarray(mean, np.float32).reshape(-1)
+        if a.shape != (nj,) or not np.all(np.isfinite(a)):
+            return a, (f"non-finite policy output ({int(np.sum(~np.isfinite(a)))} of {a.size} entries)"
                        if a.shape == (nj,) else f"policy output of shape {a.shape}")
-                break
-            target = self.default + self.scale * a
-            d.ctrl[:] = target
-            if push is not None and k == push.step:
-                force = push.world_force(d.xquat[self.torso_body])
-            on = push is not None and push.step <= k < push.step + push.steps
-            d.xfrc_applied[self.torso_body, :3] = force if on else 0.0
-            for s_ in range(nsub):
-                rec["qdot"][k * nsub + s_] = d.qvel[6:]
-                P.mj_step(m, d, 1)
-                rec["tau"][k * nsub + s_] = d.actuator_force
-                why = self._substep_divergence()
-                if why is not None:
-                    break
-            d.xfrc_applied[self.torso_body, :3] = 0.0
-            if why is None:
-                self.update_kinematics()
-                why = self._state_divergence(x0, (k + 1) * nsub * m.opt.timestep)
+        return a, None
+
+    def _physics_step(self, k: int, target, push: Push | None, force, rec: dict, x0) -> tuple[np.ndarray, str | None]:
+        """PD targets, the push force (fixed at its onset), the substeps (recording torque and
+        joint speed), kinematics; the divergence reason if the state went bad."""
+        m, d, nsub = self.model, self.data, self.n_substeps
+        d.ctrl[:] = target
+        if push is not None and k == push.step:
+            force = push.world_force(d.xquat[self.torso_body])
+        on = push is not None and push.step <= k < push.step + push.steps
+        d.xfrc_applied[self.torso_body, :3] = force if on else 0.0
+        why = None
+        for s_ in range(nsub):
+            rec["qdot"][k * nsub + s_] = d.qvel[6:]
+            P.mj_step(m, d, 1)
+            rec["tau"][k * nsub + s_] = d.actuator_force
+            why = self._substep_divergence()
             if why is not None:
                 break
-            nxt = start + k + 1
-            if hold_from is not None:
-                nxt = start + min(k + 1, hold_from)
-            cmd = min(nxt, T - 1)
-            fr, lin = self.frame(ref, cmd, a, held=hold_from is not None and k + 1 >= hold_from)
-            hist = np.concatenate([hist[1:], fr[None]])
-            rec["action"][k] = a
-            rec["target"][k] = target
-            if gate is not None:
-                rec["gate"][k] = np.asarray(gate).reshape(-1)
-            record(k + 1, cmd, lin)
-        rec["divergence"] = None
-        if why is not None:  # frames 0..k are valid; step k (-> frame k+1) is not
-            n = k + 1
-            per = {"frame": n, "step": n - 1, "substep": (n - 1) * nsub}
-            for key, v in rec.items():
-                if isinstance(v, np.ndarray):
-                    cut = per["substep"] if key in ("tau", "qdot") else per["step"] if key in (
-                        "action", "target", "gate") else per["frame"]
-                    rec[key] = v[:cut]
-            rec["divergence"] = {"frame": n, "time_s": n * self.dt, "reason": why}
-        return rec
+        d.xfrc_applied[self.torso_body, :3] = 0.0
+        if why is None:
+            self.update_kinematics()
+            why = self._state_divergence(x0, (k + 1) * nsub * m.opt.timestep)
+        return force, why
+
+    @staticmethod
+    def _command_frame(ref: Reference, start: int, k: int, hold_from: int | None) -> tuple[int, bool]:
+        """The command frame shown after step ``k`` (frozen from ``hold_from`` on) and whether it is held."""
+        nxt = start + k + 1
+        if hold_from is not None:
+            nxt = start + min(k + 1, hold_from)
+        return min(nxt, ref.length - 1), hold_from is not None and k + 1 >= hold_from
+
+    def _cut_at_divergence(self, rec: dict, n: int, why: str) -> None:
+        """Keep the frames, steps and substeps before frame ``n``; record the divergence."""
+        per = {"frame": n, "step": n - 1, "substep": (n - 1) * self.n_substeps}
+        for key, v in rec.items():
+            if isinstance(v, np.ndarray):
+                cut = per["substep"] if key in ("tau", "qdot") else per["step"] if key in (
+                    "action", "target", "gate") else per["frame"]
+                rec[key] = v[:cut]
+        rec["divergence"] = {"frame": n, "time_s": n * self.dt, "reason": why}
 
     # ------------------------------------------------------------------ protocols
     def ref_by_name(self, name: str, index: int = 0) -> Reference:

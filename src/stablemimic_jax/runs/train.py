@@ -18,12 +18,14 @@ Python API:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -95,18 +97,56 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
         return _train(cfg, Path(out_dir), resume, trainer, tensorboard, stream, max_minutes, stop)
 
 
+@dataclasses.dataclass
+class _Run:
+    """What the loop's phases share: the run's files and clock, and where it stands."""
+
+    cfg: TrainConfig
+    run_dir: Path
+    trainer: Trainer
+    stream: Any
+    t0: float
+    it: int = 0                       # the state's iteration
+    last_saved: Path | None = None    # the newest checkpoint written or restored
+    saved_it: int | None = None       # the iteration of last_saved
+    ran: int = 0                      # iterations run by this call
+
+
 def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboard: bool, stream,
            max_minutes: float | None, stop: StopSignals) -> TrainingState:
+    """The loop as named phases: start (resume or init), then per iteration: iterate (timed
+    rollout + update), guard (non-finite), log, save or stop."""
+    run = _Run(cfg, run_dir, trainer, stream, time.perf_counter())
+    ts = _start(run, resume)
+    logger = RunLogger(run_dir, cfg.iterations, tensorboard=tensorboard, stream=stream, start_iteration=run.it)
+    if logger.dropped_rows:
+        print(f"metrics.csv: dropped {logger.dropped_rows} row(s) logged after iteration {run.it}", file=stream,
+              flush=True)
+    guard = NonfiniteGuard(cfg.max_nonfinite, stream)
+    try:
+        while run.it < cfg.iterations:
+            _refuse_stop_before_first(run, stop)
+            ts, metrics, times = _iterate(run, ts)
+            progressed = _guard(run, ts, metrics, guard)
+            if progressed and (run.it % cfg.log_every == 0 or run.it == cfg.iterations):
+                _log(run, logger, ts, metrics, times, guard)
+            if _save_or_stop(run, ts, progressed, max_minutes, stop):
+                break
+    finally:
+        logger.close()
+    return ts
 
-    t0 = time.perf_counter()
-    last_saved: Path | None = None
+
+def _start(run: _Run, resume) -> TrainingState:
+    """The state to continue from (a checkpoint, else the artifact) or a fresh one; the config."""
+    cfg, trainer, stream = run.cfg, run.trainer, run.stream
     if resume is not None:
         src = resume_source(resume)
         _check_horizon(cfg, src.iteration, src.path)
         ts = None
         if src.kind == "checkpoint":
             try:
-                last_saved, ts = restore_latest(src.path, trainer.abstract_state())
+                run.last_saved, ts = restore_latest(src.path, trainer.abstract_state())
             except CheckpointError as e:
                 art = find_artifact(run_folder_of(src.path))
                 if isinstance(e, StructureError) or art is None:
@@ -115,104 +155,109 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
                 src = resume_source(art)
         if ts is None:
             ts = restore_artifact(src.path, trainer)
-        it = int(jax.device_get(ts.iteration))
-        _check_horizon(cfg, it, last_saved or src.path)
-        how = " (env states re-reset)" if last_saved is None else ""
-        print(f"resumed from {last_saved or src.path} at iteration {it}{how}", file=stream, flush=True)
+        run.it = int(jax.device_get(ts.iteration))
+        _check_horizon(cfg, run.it, run.last_saved or src.path)
+        how = " (env states re-reset)" if run.last_saved is None else ""
+        print(f"resumed from {run.last_saved or src.path} at iteration {run.it}{how}", file=stream, flush=True)
     else:
-        _refuse_existing_run(run_dir)
+        _refuse_existing_run(run.run_dir)
         ts = trainer.init()
         jax.block_until_ready(ts)
-        it = 0
+        run.it = 0
         print(f"init (env reset of {cfg.ppo.num_envs} envs): compile {trainer.compile_s.get('init', 0):.1f}s, "
-              f"total {time.perf_counter() - t0:.1f}s", file=stream, flush=True)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "config.json", json.dumps(config_to_dict(cfg), indent=2))
-
-    logger = RunLogger(run_dir, cfg.iterations, tensorboard=tensorboard, stream=stream, start_iteration=it)
-    if logger.dropped_rows:
-        print(f"metrics.csv: dropped {logger.dropped_rows} row(s) logged after iteration {it}", file=stream, flush=True)
-    guard = NonfiniteGuard(cfg.max_nonfinite, stream)
-    saved_it = it if last_saved is not None else None
-    samples = cfg.ppo.num_envs * cfg.ppo.rollout_steps
-
-    def save(state) -> Path:
-        path = save_checkpoint(run_dir, state, cfg, keep=cfg.keep_checkpoints)
-        art = save_artifact(run_dir, state, cfg)
-        print(f"saved {path} (+ {art.name}/)", file=stream, flush=True)
-        return path
-
-    ran = 0
-    try:
-        while it < cfg.iterations:
-            if stop.signum is not None and ran == 0:
-                msg = (f"stopped by {signal.Signals(stop.signum).name} before the first iteration of this call: "
-                       f"nothing new to save")
-                print(msg, file=stream, flush=True)
-                raise Interrupted(stop.signum, it, None, msg)
-            first_roll, first_upd = trainer.rollout._exe is None, trainer.update._exe is None
-            first = first_roll or first_upd
-            ta = time.perf_counter()
-            ts, traj = trainer.rollout(ts)
-            jax.block_until_ready(traj)
-            tb = time.perf_counter()
-            ts, metrics = trainer.update(ts, traj)
-            jax.block_until_ready(metrics)
-            tc = time.perf_counter()
-            ran += 1
-            comp = trainer.compile_s
-            t_roll = (tb - ta) - (comp.get("rollout", 0.0) if first_roll else 0.0)
-            t_upd = (tc - tb) - (comp.get("update", 0.0) if first_upd else 0.0)
-            if first:
-                print(f"compiled rollout in {comp.get('rollout', 0):.1f}s, update in {comp.get('update', 0):.1f}s",
-                      file=stream, flush=True)
-
-            # ---- non-finite: a skipped update (the update's guard) or a state that went bad
-            guard_m = {GUARD_METRIC: float(jax.device_get(metrics[GUARD_METRIC]))} if GUARD_METRIC in metrics else {}
-            bad = nonfinite_fields(ts)
-            if bad:
-                raise TrainingError(
-                    f"the update of iteration {it + 1} left non-finite values in {', '.join(bad)} (it was not "
-                    f"skipped); nothing saved; last good checkpoint: {last_saved or 'none'}")
-            new_it = int(jax.device_get(ts.iteration))
-            if guard.observe(max(new_it, it + 1), guard_m):
-                if saved_it != new_it:  # the state is finite (checked above); keep=0: older ones stay
-                    last_saved, saved_it = save_checkpoint(run_dir, ts, cfg, keep=0), new_it
-                    save_artifact(run_dir, ts, cfg)
-                path = last_saved
-                raise TrainingError(
-                    f"{guard.in_row} updates in a row were non-finite and skipped (iterations "
-                    f"{guard.first_in_row}-{max(new_it, it + 1)}; limit max_nonfinite={cfg.max_nonfinite}); "
-                    f"stopped. The last good state is saved as {path} (older checkpoints kept); look at "
-                    f"{run_dir / 'metrics.csv'}, then e.g. lower ppo.learning_rate and --resume {run_dir}")
-            progressed = new_it > it
-            it = new_it
-
-            if progressed and (it % cfg.log_every == 0 or it == cfg.iterations):
-                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                m["guard/nonfinite_total"] = float(guard.total)
-                m["time/rollout_s"] = t_roll
-                m["time/update_s"] = t_upd
-                m["time/iteration_s"] = t_roll + t_upd
-                m["time/compile_s"] = sum(comp.values())
-                m["perf/env_steps_per_s"] = samples / max(t_roll + t_upd, 1e-9)
-                m["perf/env_steps_per_s_per_device"] = m["perf/env_steps_per_s"] / cfg.devices
-                logger.log(it, env_steps_of(ts), m)
-            out_of_time = max_minutes is not None and time.perf_counter() - t0 > 60.0 * max_minutes
-            stopping = stop.signum is not None
-            due = progressed and ((cfg.checkpoint_every and it % cfg.checkpoint_every == 0)
-                                  or it == cfg.iterations)
-            if (due or out_of_time or stopping) and saved_it != it:
-                last_saved, saved_it = save(ts), it
-            if stopping:
-                name = signal.Signals(stop.signum).name
-                print(f"stopped by {name} at iteration {it}: {last_saved} is the checkpoint to continue from; "
-                      f"continue with: python -m experiments.train --resume {run_dir}", file=stream, flush=True)
-                raise Interrupted(stop.signum, it, last_saved)
-            if out_of_time:
-                print(f"stopping after {max_minutes} min at iteration {it}; continue with --resume {run_dir}",
-                      file=stream, flush=True)
-                break
-    finally:
-        logger.close()
+              f"total {time.perf_counter() - run.t0:.1f}s", file=stream, flush=True)
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run.run_dir / "config.json", json.dumps(config_to_dict(cfg), indent=2))
+    run.saved_it = run.it if run.last_saved is not None else None
     return ts
+
+
+def _refuse_stop_before_first(run: _Run, stop: StopSignals) -> None:
+    if stop.signum is not None and run.ran == 0:
+        msg = (f"stopped by {signal.Signals(stop.signum).name} before the first iteration of this call: "
+               f"nothing new to save")
+        print(msg, file=run.stream, flush=True)
+        raise Interrupted(stop.signum, run.it, None, msg)
+
+
+def _iterate(run: _Run, ts):
+    """One rollout and one update, each timed apart (first-call compile time left out)."""
+    trainer = run.trainer
+    first_roll, first_upd = trainer.rollout._exe is None, trainer.update._exe is None
+    ta = time.perf_counter()
+    ts, traj = trainer.rollout(ts)
+    jax.block_until_ready(traj)
+    tb = time.perf_counter()
+    ts, metrics = trainer.update(ts, traj)
+    jax.block_until_ready(metrics)
+    tc = time.perf_counter()
+    run.ran += 1
+    comp = trainer.compile_s
+    t_roll = (tb - ta) - (comp.get("rollout", 0.0) if first_roll else 0.0)
+    t_upd = (tc - tb) - (comp.get("update", 0.0) if first_upd else 0.0)
+    if first_roll or first_upd:
+        print(f"compiled rollout in {comp.get('rollout', 0):.1f}s, update in {comp.get('update', 0):.1f}s",
+              file=run.stream, flush=True)
+    return ts, metrics, (t_roll, t_upd)
+
+
+def _guard(run: _Run, ts, metrics, guard: NonfiniteGuard) -> bool:
+    """Non-finite: a skipped update (the update's guard) or a state that went bad. Advances
+    ``run.it``; True when the iteration counter moved."""
+    cfg, run_dir, it = run.cfg, run.run_dir, run.it
+    guard_m = {GUARD_METRIC: float(jax.device_get(metrics[GUARD_METRIC]))} if GUARD_METRIC in metrics else {}
+    bad = nonfinite_fields(ts)
+    if bad:
+        raise TrainingError(
+            f"the update of iteration {it + 1} left non-finite values in {', '.join(bad)} (it was not "
+            f"skipped); nothing saved; last good checkpoint: {run.last_saved or 'none'}")
+    new_it = int(jax.device_get(ts.iteration))
+    if guard.observe(max(new_it, it + 1), guard_m):
+        if run.saved_it != new_it:  # the state is finite (checked above); keep=0: older ones stay
+            run.last_saved, run.saved_it = save_checkpoint(run_dir, ts, cfg, keep=0), new_it
+            save_artifact(run_dir, ts, cfg)
+        path = run.last_saved
+        raise TrainingError(
+            f"{guard.in_row} updates in a row were non-finite and skipped (iterations "
+            f"{guard.first_in_row}-{max(new_it, it + 1)}; limit max_nonfinite={cfg.max_nonfinite}); "
+            f"stopped. The last good state is saved as {path} (older checkpoints kept); look at "
+            f"{run_dir / 'metrics.csv'}, then e.g. lower ppo.learning_rate and --resume {run_dir}")
+    run.it = new_it
+    return new_it > it
+
+
+def _log(run: _Run, logger: RunLogger, ts, metrics, times, guard: NonfiniteGuard) -> None:
+    cfg, (t_roll, t_upd) = run.cfg, times
+    m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    m["guard/nonfinite_total"] = float(guard.total)
+    m["time/rollout_s"] = t_roll
+    m["time/update_s"] = t_upd
+    m["time/iteration_s"] = t_roll + t_upd
+    m["time/compile_s"] = sum(run.trainer.compile_s.values())
+    m["perf/env_steps_per_s"] = cfg.ppo.num_envs * cfg.ppo.rollout_steps / max(t_roll + t_upd, 1e-9)
+    m["perf/env_steps_per_s_per_device"] = m["perf/env_steps_per_s"] / cfg.devices
+    logger.log(run.it, env_steps_of(ts), m)
+
+
+def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, stop: StopSignals) -> bool:
+    """Checkpoint + artifact when due, out of time or stopping; Interrupted on a signal; True
+    when the time budget is spent (the loop ends)."""
+    cfg, it, stream = run.cfg, run.it, run.stream
+    out_of_time = max_minutes is not None and time.perf_counter() - run.t0 > 60.0 * max_minutes
+    stopping = stop.signum is not None
+    due = progressed and ((cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or it == cfg.iterations)
+    if (due or out_of_time or stopping) and run.saved_it != it:
+        path = save_checkpoint(run.run_dir, ts, cfg, keep=cfg.keep_checkpoints)
+        art = save_artifact(run.run_dir, ts, cfg)
+        print(f"saved {path} (+ {art.name}/)", file=stream, flush=True)
+        run.last_saved, run.saved_it = path, it
+    if stopping:
+        name = signal.Signals(stop.signum).name
+        print(f"stopped by {name} at iteration {it}: {run.last_saved} is the checkpoint to continue from; "
+              f"continue with: python -m experiments.train --resume {run.run_dir}", file=stream, flush=True)
+        raise Interrupted(stop.signum, it, run.last_saved)
+    if out_of_time:
+        print(f"stopping after {max_minutes} min at iteration {it}; continue with --resume {run.run_dir}",
+              file=stream, flush=True)
+        return True
+    return False
