@@ -203,3 +203,33 @@ def test_only_the_robot_registry_names_the_g1():
     bad = [n for n, p in modules.items() if not n.startswith("stablemimic_jax.robots")
            and "stablemimic_jax.robots.g1" in _imports(p, modules)]
     assert not bad, bad
+
+
+def test_the_readme_tree_lists_every_module():
+    """The package tree in the README's "Where each idea lives" names every module of each
+    subpackage (and every top-level module) and nothing that is gone."""
+    import re
+
+    text = (REPO / "README.md").read_text()
+    section = text[text.index("## Where each idea lives"):]
+    block = section[section.index("```") + 3:]
+    block = block[:block.index("```")]
+    lines: dict[str, str] = {}
+    current = "core"
+    for line in block.strip("\n").splitlines():
+        m = re.match(r"^(\w+)/\s", line)
+        if m:
+            current = m.group(1)
+        elif not line.startswith(" "):
+            current = "core"
+        lines[current] = lines.get(current, "") + " " + line
+    for name in _modules():
+        parts = name.split(".")
+        if parts[-1] == "__init__" or name == "stablemimic_jax" or len(parts) == 2 and parts[1] in ALLOWED:
+            continue
+        layer, stem = _layer(name), parts[-1]
+        assert layer in lines, f"README tree has no line for {layer}/"
+        assert re.search(rf"\b{stem}\b", lines[layer]), f"README tree line of {layer}/ misses {stem}"
+    for layer, line in lines.items():
+        if layer != "core":
+            assert (PKG_DIR / layer).is_dir(), f"README lists {layer}/, not in the tree"
