@@ -80,6 +80,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--process-id", type=int, help="with --distributed: this process's index")
     ap.add_argument("--max-minutes", type=float, metavar="M",
                     help="stop after M minutes of wall time with a checkpoint (resume later)")
+    ap.add_argument("--artifact-minutes", type=float, default=2.0, metavar="N",
+                    help="also write the compact resume artifact every N minutes of training (default 2; "
+                         "0: only with the checkpoints), so a machine taken back loses at most N minutes")
+    ap.add_argument("--compile-cache", type=Path, metavar="DIR",
+                    help="JAX's persistent compilation cache folder (else $JAX_COMPILATION_CACHE_DIR): a second "
+                         "run of the same code on the same machine skips the compile")
     ap.add_argument("--dry-run", action="store_true", help="build env and networks, print, exit")
     ap.add_argument("--no-tensorboard", action="store_true", help="skip the TensorBoard event files")
     return ap
@@ -111,7 +117,10 @@ def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
             raise ValueError(f"--resume {args.resume} is a {cfg.preset!r} run, not {args.method!r}")
         if args.preset is not None and args.preset != cfg.size:
             raise ValueError(f"--resume {args.resume} is a {cfg.size!r}-size run; --preset cannot change when resuming")
-        cfg = dataclasses.replace(cfg, **fields)
+        cfg, moved = Cfg.relocate_motions(dataclasses.replace(cfg, **fields))
+        if moved:
+            print(f"motions: {len(moved)} file(s) not at their saved paths, found by name here "
+                  f"(first: {moved[0]})", flush=True)
         cfg = Cfg.apply_overrides(cfg, args.overrides)
         Cfg.validate_config(cfg)
         if cfg.iterations < src.iteration:
@@ -184,8 +193,24 @@ def _names(names, most: int = 8) -> str:
     return ", ".join(names[:most]) + (f", ... ({len(names) - most} more)" if len(names) > most else "")
 
 
+def enable_compile_cache(path: Path) -> None:
+    """JAX's persistent compilation cache in ``path``: every compiled program (init, rollout,
+    update) is stored there, so a later process with the same code, shapes and jax version on the
+    same machine loads it instead of compiling (the chunk runner sets it for every chunk)."""
+    import jax
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.artifact_minutes < 0:
+        print(f"error: --artifact-minutes must be >= 0, got {args.artifact_minutes:g}", file=sys.stderr)
+        return 2
+    if args.compile_cache is not None:
+        enable_compile_cache(args.compile_cache)
     if args.distributed:  # JAX's own multi-host runtime; must precede any other jax call
         import jax
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
@@ -235,7 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"run folder: {out}", flush=True)
     try:
         T.train(cfg, out, resume=args.resume, trainer=trainer, tensorboard=not args.no_tensorboard,
-                max_minutes=args.max_minutes)
+                max_minutes=args.max_minutes, artifact_minutes=args.artifact_minutes or None)
     except Interrupted as e:
         return e.exit_code
     except TrainingError as e:

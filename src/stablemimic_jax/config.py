@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS
+from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS, MOTIONS_DIR, lafan_dir
 
 PRESETS = ("moe", "mlp", "tracking_only")
 SIZES = ("full", "smoke")
@@ -479,3 +479,28 @@ def _parse(cur, raw, full):
     except ValueError:
         raise ValueError(f"override {full!r}: expected a value like {cur!r}") from None
     raise ValueError(f"override {full!r}: cannot set a field of type {type(cur).__name__}")
+
+
+def relocate_motions(cfg: TrainConfig) -> tuple[TrainConfig, list[str]]:
+    """A run carried to another machine (a resume artifact, a published policy folder) names its
+    motion files by the paths of the machine it was made on. A path that does not exist here is
+    replaced by the file of the same name in the LAFAN1 folder (``paths.lafan_dir()``) or in the
+    embedded ``motions/``, where there is one; paths that exist, or have no such file, stay (the
+    loader then names the missing file). Returns (config, ["old -> new", ...])."""
+    from pathlib import Path
+    moved: list[str] = []
+
+    def fix(paths: tuple[str, ...]) -> tuple[str, ...]:
+        out = []
+        for p in paths:
+            new = p
+            if not Path(p).exists():
+                for d in (lafan_dir(), MOTIONS_DIR):
+                    cand = d / Path(p).name
+                    if cand.is_file():
+                        new = str(cand)
+                        moved.append(f"{p} -> {new}")
+                        break
+            out.append(new)
+        return tuple(out)
+    return dataclasses.replace(cfg, motions=fix(cfg.motions), getup_motions=fix(cfg.getup_motions)), moved

@@ -124,11 +124,14 @@ def progress_line(iteration: int, total: int, m: dict[str, float]) -> str:
              f"rollout {g('time/rollout_s'):.2f}s update {g('time/update_s'):.2f}s",
              f"reward {g('rollout/reward'):+.4f}",
              f"ep_len {g('episode/length'):6.1f}",
-             f"ep_ret {g('episode/return'):+8.2f}"]
+             f"ep_ret {g('episode/return'):+8.2f}",
+             f"trk_len {g('episode/length_tracking'):5.1f}",
+             f"rec ok/timeout {g('term/recovery_success'):.0f}/{g('term/recovery_timeout'):.0f}"]
     if "gate/motion_weight_tracking" in m:
         parts.append("gate w_motion trk {:.2f} rec {:.2f} trn {:.2f}".format(
             *(g(f"gate/motion_weight_{n}") for n in REGIME_NAMES)))
-    parts.append(f"kl {g('ppo/approx_kl'):.4f} lr {g('ppo/lr'):.1e} std {g('ppo/std'):.2f}")
+    parts.append(f"kl {g('ppo/approx_kl'):.4f} (last {g('ppo/approx_kl_last'):.4f}) "
+                 f"lr {g('ppo/lr_mean'):.1e} (max {g('ppo/lr_max'):.1e}) std {g('ppo/std'):.2f}")
     if NonfiniteGuard.skipped(m):
         parts.append("UPDATE SKIPPED (non-finite)")
     return " | ".join(parts)

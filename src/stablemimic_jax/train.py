@@ -69,7 +69,7 @@ def _check_horizon(cfg: TrainConfig, iteration: int, where) -> None:
 
 def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLike | None = None,
           trainer: Trainer | None = None, tensorboard: bool = True, stream=None,
-          max_minutes: float | None = None) -> TrainingState:
+          max_minutes: float | None = None, artifact_minutes: float | None = None) -> TrainingState:
     """Run (or continue from ``resume``) up to ``cfg.iterations``; returns the final state.
 
     ``resume``: a run folder (its newest readable complete checkpoint; an unreadable one is
@@ -77,7 +77,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
     folder holding ``artifact/`` and no ``checkpoints/``; env states re-reset, see
     ``stablemimic_jax.artifact``). ``metrics.csv`` / TensorBoard are cut back to the restored
     iteration. ``max_minutes``: stop after the iteration that passes this wall time (from the
-    start of the call) with a checkpoint, so long runs go in chunks.
+    start of the call) with a checkpoint, so long runs go in chunks. ``artifact_minutes``: also
+    write the compact resume artifact every that many minutes of wall time (besides the one with
+    every checkpoint), so a machine taken back loses at most that much training.
 
     Every checkpoint is followed by the compact artifact ``<run>/artifact/``. Nothing non-finite
     is ever saved. Stops by exception:
@@ -92,11 +94,12 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
     validate_config(cfg)
     trainer = trainer or Trainer(cfg)
     with StopSignals() as stop:  # from here on (restore / init compile included)
-        return _train(cfg, Path(out_dir), resume, trainer, tensorboard, stream, max_minutes, stop)
+        return _train(cfg, Path(out_dir), resume, trainer, tensorboard, stream, max_minutes, stop,
+                      artifact_minutes)
 
 
 def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboard: bool, stream,
-           max_minutes: float | None, stop: StopSignals) -> TrainingState:
+           max_minutes: float | None, stop: StopSignals, artifact_minutes: float | None = None) -> TrainingState:
 
     t0 = time.perf_counter()
     last_saved: Path | None = None
@@ -143,6 +146,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
         return path
 
     ran = 0
+    artifact_t = time.perf_counter()  # the artifact clock: last artifact written (or the loop's start)
     try:
         while it < cfg.iterations:
             if stop.signum is not None and ran == 0:
@@ -204,6 +208,13 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
                                   or it == cfg.iterations)
             if (due or out_of_time or stopping) and saved_it != it:
                 last_saved, saved_it = save(ts), it
+                artifact_t = time.perf_counter()
+            elif artifact_minutes and progressed and time.perf_counter() - artifact_t >= 60.0 * artifact_minutes:
+                tw = time.perf_counter()
+                art = save_artifact(run_dir, ts, cfg)
+                artifact_t = time.perf_counter()
+                print(f"artifact at iteration {it} ({art}, every {artifact_minutes:g} min): written in "
+                      f"{artifact_t - tw:.2f}s", file=stream, flush=True)
             if stopping:
                 name = signal.Signals(stop.signum).name
                 print(f"stopped by {name} at iteration {it}: {last_saved} is the checkpoint to continue from; "

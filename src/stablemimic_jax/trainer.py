@@ -416,7 +416,12 @@ class Trainer:
         m["ppo/grad_norm"] = jnp.mean(lm["grad_norm"])
         m["ppo/grad_norm_actor"] = jnp.mean(lm["grad_norm_actor"])
         m["ppo/grad_norm_critic"] = jnp.mean(lm["grad_norm_critic"])
+        # The lr adapts every minibatch (rsl_rl), so the end-of-iteration value can hide a sawtooth
+        # within the iteration: log what the minibatch steps actually used, and the last KL.
         m["ppo/lr"] = lr
+        m["ppo/lr_mean"] = jnp.mean(lm["lr"])
+        m["ppo/lr_max"] = jnp.max(lm["lr"])
+        m["ppo/approx_kl_last"] = lm["approx_kl"][-1, -1]
         return m
 
     # ------------------------------------------------------------------ fused

@@ -1,0 +1,414 @@
+"""Grow one training run across short, preemptible GPU stretches: a detached chunk runner.
+
+    python -m experiments.chunk start [--minutes M] [--artifact-minutes N] [--home DIR] [--wheels DIR]
+                                      [--source PATH] [-- TRAIN ARGS...]
+    python -m experiments.chunk poll SECONDS [--home DIR]
+    python -m experiments.chunk collect DIR [--home DIR] [--log-lines N]
+
+``start`` makes a machine ready and starts one chunk of training, detached:
+  1. installs the missing packages from a folder of wheels (``--wheels``, default ``.whl/`` of
+     the repo; ``pip install --no-deps --no-index``) when the machine has no package index;
+  2. copies the committed code (``git archive HEAD``; without git, the tracked folders) to a
+     frozen folder ``<home>/code-<tag>``, so that edits cannot reach the running job (the same
+     code gives the same folder, so JAX's persistent compilation cache ``<home>/jax_cache`` hits
+     for a second chunk on the same machine);
+  3. starts ``python -m experiments.train`` in its own process session (``setsid``), logging to
+     ``<home>/train_log.txt``, with ``--max-minutes M --artifact-minutes N --compile-cache``.
+     Without TRAIN ARGS it continues the newest of: the run of an earlier chunk on this machine
+     (``<home>/runs/moe_lafan``, exact), ``policies/moe_lafan/`` (its artifact) and any artifact
+     under ``../shared/runs/`` whose config the current code reads; with none, a fresh ``moe``
+     run on the 14 LAFAN1 clips (``paths.lafan_dir()``).
+``poll SECONDS`` waits while the job runs (at most SECONDS), then prints its state, the last
+progress line, GPU utilisation and memory (``nvidia-smi``) and the iteration and age of the newest
+artifact. Exit status 0 while it runs or after it finished well, else the job's status.
+``collect DIR`` copies what must outlast the machine into DIR: ``artifact/`` (parts + manifest),
+``metrics.csv``, ``config.json``, ``train_log_tail.txt`` and ``chunk.json`` (date, GPU, minutes,
+iterations from -> to; the row ``publish_policy`` adds to the policy's chunk table): at most 8
+files of at most 16 MiB. ``train --resume DIR`` continues from it on any machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RUN_NAME = "moe_lafan"
+POLICY_DIR = REPO / "policies" / RUN_NAME
+SHARED_RUNS = REPO.parent / "shared" / "runs"
+FROZEN_ITEMS = ("pyproject.toml", "src", "experiments", "robots", "motions")
+NEEDED_MODULES = ("jax", "mujoco", "mujoco.mjx", "brax", "flax", "optax", "orbax.checkpoint", "tensorboardX")
+MAX_FILES, MAX_FILE_BYTES = 8, 16 * 2**20
+
+
+class ChunkError(RuntimeError):
+    """A chunk verb that cannot do what was asked (CLI: one ``error:`` line, status 2)."""
+
+
+def default_home() -> Path:
+    return Path(os.environ.get("STABLEMIMIC_CHUNK_HOME", "/tmp/stablemimic_chunk"))
+
+
+# ====================================================================== start
+def ensure_packages(wheels: Path | None, python: str = sys.executable) -> list[str]:
+    """Install the wheels of ``wheels`` (no index, no deps) when a needed module is missing;
+    returns the modules that were missing."""
+    probe = "import importlib, sys\nmissing=[]\nfor m in sys.argv[1:]:\n    try: importlib.import_module(m)\n" \
+            "    except Exception: missing.append(m)\nprint(' '.join(missing))"
+    out = subprocess.run([python, "-c", probe, *NEEDED_MODULES], capture_output=True, text=True, check=True)
+    missing = out.stdout.split()
+    if missing:
+        whls = sorted(wheels.glob("*.whl")) if wheels is not None and wheels.is_dir() else []
+        if not whls:
+            raise ChunkError(f"missing module(s) {', '.join(missing)} and no wheels in {wheels} to install them from")
+        print(f"installing {len(whls)} wheel(s) from {wheels} (missing: {', '.join(missing)})", flush=True)
+        subprocess.run([python, "-m", "pip", "install", "-q", "--no-deps", "--no-index", *map(str, whls)], check=True)
+    return missing
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def _tree_hash(root: Path) -> str:
+    h = hashlib.sha256()
+    for item in FROZEN_ITEMS:
+        base = root / item
+        files = [base] if base.is_file() else sorted(p for p in base.rglob("*") if p.is_file()
+                                                      and "__pycache__" not in p.parts)
+        for f in files:
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def freeze_code(home: Path) -> Path:
+    """Copy the committed code to ``<home>/code-<tag>`` (once per tag) and return it."""
+    head = _git("rev-parse", "--short=12", "HEAD")
+    tag = head or "tree-" + _tree_hash(REPO)
+    dest = home / f"code-{tag}"
+    if (dest / ".frozen").is_file():
+        return dest
+    tmp = home / f".code-{tag}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    if head:
+        archive = tmp / ".head.tar"
+        subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", "-o", str(archive), "HEAD",
+                        *FROZEN_ITEMS], check=True)
+        with tarfile.open(archive) as t:
+            t.extractall(tmp, filter="data")
+        archive.unlink()
+    else:
+        for item in FROZEN_ITEMS:
+            src = REPO / item
+            if src.is_dir():
+                shutil.copytree(src, tmp / item, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+            elif src.is_file():
+                shutil.copy2(src, tmp / item)
+    (tmp / ".frozen").write_text(json.dumps({"tag": tag, "from": str(REPO), "time": time.time()}))
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+    return dest
+
+
+def _iteration_of(path: Path) -> int:
+    """The iteration a resume source stands at (-1 when unreadable)."""
+    sys.path.insert(0, str(REPO / "src"))
+    from stablemimic_jax.checkpoint import resume_source
+    try:
+        return resume_source(path).iteration
+    except (OSError, ValueError):
+        return -1
+
+
+def _readable_config(art: Path) -> bool:
+    """Whether the current code reads an artifact's config (manifest) as a valid run config."""
+    from stablemimic_jax.artifact import read_manifest
+    from stablemimic_jax.config import config_from_dict, validate_config
+    try:
+        _, manifest = read_manifest(art)
+        validate_config(config_from_dict(manifest["config"]))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"skipping {art}: its config does not fit this code ({' '.join(str(e).split())[:200]})", flush=True)
+        return False
+    return True
+
+
+def resume_candidates(home: Path, policy_dir: Path = POLICY_DIR, shared_runs: Path = SHARED_RUNS) -> list[tuple[int, Path]]:
+    """(iteration, path) of every source a chunk could continue, newest first: this machine's
+    earlier chunk run, the policy folder's artifact, and the artifacts under ``shared_runs``."""
+    sys.path.insert(0, str(REPO / "src"))
+    from stablemimic_jax.artifact import find_artifact
+    found: list[tuple[int, Path]] = []
+    local = home / "runs" / RUN_NAME
+    if local.is_dir() and _iteration_of(local) >= 0:
+        found.append((_iteration_of(local), local))
+    arts = []
+    if find_artifact(policy_dir) is not None:
+        arts.append(policy_dir)
+    if shared_runs.is_dir():
+        arts += [d for d in sorted(shared_runs.iterdir()) if d.is_dir() and find_artifact(d) is not None]
+    for a in arts:
+        if _readable_config(find_artifact(a)):
+            found.append((_iteration_of(a), a))
+    # newest first; on a tie this machine's own run (exact env states) wins, as it was listed first
+    order = {p: i for i, (_, p) in enumerate(found)}
+    return sorted(found, key=lambda ip: (-ip[0], order[ip[1]]))
+
+
+def default_train_args(home: Path, source: Path | None = None) -> list[str]:
+    """Continue the newest resume source, else a fresh ``moe`` run on the 14 LAFAN1 clips."""
+    out = home / "runs" / RUN_NAME
+    if source is None:
+        cands = resume_candidates(home)
+        source = cands[0][1] if cands else None
+    if source is not None:
+        source = source.resolve()
+        if source == out.resolve():
+            return ["--resume", str(out)]
+        if out.exists():  # a stale run of an older source: keep it aside, never mix two runs
+            out.rename(out.with_name(f"{RUN_NAME}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
+        return ["--resume", str(source), "--out", str(out)]
+    sys.path.insert(0, str(REPO / "src"))
+    from stablemimic_jax.paths import lafan_dir
+    lafan = lafan_dir().resolve()
+    dance = sorted(lafan.glob("dance*.csv"))
+    getup = sorted(lafan.glob("fallAndGetUp*.csv"))
+    if len(dance) != 8 or len(getup) != 6:
+        raise ChunkError(f"{lafan}: expected the 8 dance and 6 get-up LAFAN1 G1 clips, found {len(dance)} and "
+                         f"{len(getup)} (set STABLEMIMIC_LAFAN_DIR)")
+    if out.exists():
+        out.rename(out.with_name(f"{RUN_NAME}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
+    return ["moe", "--motions", *map(str, dance), "--getup-motions", *map(str, getup), "--out", str(out)]
+
+
+def start(home: Path, minutes: float, artifact_minutes: float, train_args: Sequence[str],
+          wheels: Path | None = None, source: Path | None = None, python: str = sys.executable) -> dict:
+    home.mkdir(parents=True, exist_ok=True)
+    job = _read_job(home, missing_ok=True)
+    if job and _alive(home, job):
+        raise ChunkError(f"a chunk is already running (pid {job['pid']}, log {job['log']}); poll it or wait")
+    ensure_packages(wheels, python)
+    code = freeze_code(home)
+    args = list(train_args) or default_train_args(home, source)
+    out_dir = Path(args[args.index("--out") + 1]) if "--out" in args else None
+    if out_dir is None and "--resume" in args:
+        out_dir = Path(args[args.index("--resume") + 1])
+    cmd = [python, "-m", "experiments.train", *args, "--max-minutes", f"{minutes:g}",
+           "--artifact-minutes", f"{artifact_minutes:g}", "--compile-cache", str(home / "jax_cache")]
+    log = home / "train_log.txt"
+    rc_file = home / "job.rc"
+    rc_file.unlink(missing_ok=True)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code / "src"), str(code)]), PYTHONUNBUFFERED="1")
+    env.setdefault("MUJOCO_GL", "disable")
+    shell = f'{" ".join(_q(c) for c in cmd)}; echo $? > {_q(str(rc_file))}'
+    with open(log, "ab") as f:
+        f.write(f"\n=== chunk start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(cmd)}\n".encode())
+        f.flush()
+        proc = subprocess.Popen(["sh", "-c", shell], cwd=code, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+    start_it = _iteration_of(Path(args[args.index("--resume") + 1])) if "--resume" in args else 0
+    job = {"pid": proc.pid, "log": str(log), "rc_file": str(rc_file), "code": str(code), "cmd": cmd,
+           "run_dir": str(out_dir) if out_dir else None, "started": time.time(), "minutes": minutes,
+           "start_iteration": max(start_it, 0), "device": _gpu_name()}
+    (home / "job.json").write_text(json.dumps(job, indent=2))
+    print(f"started chunk: pid {proc.pid}, code {code.name}, run {out_dir}, log {log}", flush=True)
+    print("  " + " ".join(cmd), flush=True)
+    return job
+
+
+def _q(s: str) -> str:
+    return "'" + s.replace("'", "'\"'\"'") + "'"
+
+
+# ====================================================================== poll
+def _read_job(home: Path, missing_ok: bool = False) -> dict | None:
+    path = home / "job.json"
+    if not path.is_file():
+        if missing_ok:
+            return None
+        raise ChunkError(f"{path}: no chunk was started here (run `python -m experiments.chunk start` first)")
+    return json.loads(path.read_text())
+
+
+def _rc(job: dict) -> int | None:
+    try:
+        return int(Path(job["rc_file"]).read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def _alive(home: Path, job: dict) -> bool:
+    if _rc(job) is not None:
+        return False
+    try:
+        stat = Path(f"/proc/{job['pid']}/stat").read_text()
+        return stat.rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        try:
+            os.kill(job["pid"], 0)
+            return True
+        except OSError:
+            return False
+
+
+def _gpu_name() -> str | None:
+    out = _smi("name")
+    return out[0] if out else None
+
+
+def _smi(query: str) -> list[str]:
+    try:
+        r = subprocess.run(["nvidia-smi", f"--query-gpu={query}", "--format=csv,noheader"], capture_output=True,
+                           text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired):
+        return []
+    return [ln.strip() for ln in r.stdout.splitlines() if ln.strip()] if r.returncode == 0 else []
+
+
+def _last_lines(path: Path, n: int) -> list[str]:
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 400 * n - 4096))
+            return f.read().decode(errors="replace").splitlines()[-n:]
+    except OSError:
+        return []
+
+
+def _newest_artifact(job: dict) -> tuple[int, float] | None:
+    if not job.get("run_dir"):
+        return None
+    sys.path.insert(0, str(REPO / "src"))
+    from stablemimic_jax.artifact import find_artifact
+    art = find_artifact(Path(job["run_dir"]))
+    if art is None:
+        return None
+    man = json.loads((art / "manifest.json").read_text())
+    return int(man["iteration"]), time.time() - (art / "manifest.json").stat().st_mtime
+
+
+def poll(home: Path, seconds: float, stream=None) -> int:
+    stream = stream or sys.stdout
+    job = _read_job(home)
+    t_end = time.time() + seconds
+    while _alive(home, job) and time.time() < t_end:
+        time.sleep(min(5.0, max(0.0, t_end - time.time())))
+    rc = _rc(job)
+    running = _alive(home, job)
+    lines = _last_lines(Path(job["log"]), 400)
+    progress = [ln for ln in lines if ln.startswith("it ")]
+    state = "running" if running else (f"finished (exit {rc})" if rc is not None else "gone (no exit status)")
+    print(f"chunk {state}; {(time.time() - job['started']) / 60:.1f} min since start", file=stream)
+    print(f"  last progress: {progress[-1] if progress else '(none yet)'}", file=stream)
+    if lines:
+        print(f"  last log line: {lines[-1]}", file=stream)
+    gpu = _smi("utilization.gpu,memory.used,memory.total")
+    print(f"  GPU: {'; '.join(gpu) if gpu else 'no nvidia-smi'}", file=stream)
+    art = _newest_artifact(job)
+    print("  newest artifact: " + (f"iteration {art[0]}, {art[1]:.0f} s old" if art else "none yet"), file=stream,
+          flush=True)
+    if running or rc == 0:
+        return 0
+    return rc if rc is not None else 1
+
+
+# ====================================================================== collect
+def collect(home: Path, dest: Path, log_lines: int = 400) -> list[Path]:
+    job = _read_job(home)
+    sys.path.insert(0, str(REPO / "src"))
+    from stablemimic_jax.artifact import find_artifact, read_manifest
+    run = Path(job["run_dir"]) if job.get("run_dir") else None
+    art = find_artifact(run) if run is not None else None
+    if art is None:
+        raise ChunkError(f"{run}: no resume artifact yet; nothing to collect")
+    _, manifest = read_manifest(art)  # checks every part's size and sha256
+    files = [(p, Path("artifact") / p.name) for p in sorted(art.iterdir()) if p.is_file()]
+    for name in ("metrics.csv", "config.json"):
+        if (run / name).is_file():
+            files.append((run / name, Path(name)))
+    n_total = len(files) + 2  # + the log tail + chunk.json
+    big = [str(p) for p, _ in files if p.stat().st_size > MAX_FILE_BYTES]
+    if n_total > MAX_FILES or big:
+        raise ChunkError(f"collect would bring {n_total} files (limit {MAX_FILES})"
+                         + (f"; over {MAX_FILE_BYTES >> 20} MiB: {', '.join(big)}" if big else ""))
+    tmp = dest.parent / f".{dest.name}.collect-tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "artifact").mkdir(parents=True)
+    for src, rel in files:
+        shutil.copy2(src, tmp / rel)
+    (tmp / "train_log_tail.txt").write_text("\n".join(_last_lines(Path(job["log"]), log_lines)) + "\n")
+    now = time.time()
+    chunk = {"date": time.strftime("%Y-%m-%d", time.gmtime(job["started"])), "device": job.get("device"),
+             "code": Path(job["code"]).name.removeprefix("code-"), "started": job["started"], "collected": now,
+             "wall_minutes": round((now - job["started"]) / 60.0, 2), "iteration_from": job.get("start_iteration", 0),
+             "iteration_to": int(manifest["iteration"]), "env_steps_to": int(manifest["env_steps"])}
+    (tmp / "chunk.json").write_text(json.dumps(chunk, indent=2))
+    if dest.exists():
+        shutil.rmtree(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp.rename(dest)
+    out = sorted(p for p in dest.rglob("*") if p.is_file())
+    print(f"collected {len(out)} files into {dest} (iteration {chunk['iteration_to']}): "
+          + ", ".join(str(p.relative_to(dest)) for p in out), flush=True)
+    return out
+
+
+# ====================================================================== CLI
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    train_args: list[str] = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, train_args = argv[:i], argv[i + 1:]
+    ap = argparse.ArgumentParser(prog="python -m experiments.chunk", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--home", type=Path, default=None, help="chunk folder (default $STABLEMIMIC_CHUNK_HOME or "
+                                                              "/tmp/stablemimic_chunk)")
+    sub = ap.add_subparsers(dest="verb", required=True)
+    s = sub.add_parser("start", help="start one detached chunk of training")
+    s.add_argument("--minutes", type=float, default=10.0, help="train for M minutes, then checkpoint and stop")
+    s.add_argument("--artifact-minutes", type=float, default=2.0, help="resume artifact every N minutes")
+    s.add_argument("--wheels", type=Path, default=REPO / ".whl", help="folder of wheels for a machine without index")
+    s.add_argument("--source", type=Path, help="continue this run / artifact instead of the newest found")
+    p = sub.add_parser("poll", help="wait while the chunk runs, then print its state")
+    p.add_argument("seconds", type=float)
+    c = sub.add_parser("collect", help="copy the newest artifact, metrics, config and log tail into DIR")
+    c.add_argument("dest", type=Path)
+    c.add_argument("--log-lines", type=int, default=400)
+    args = ap.parse_args(argv)
+    home = args.home or default_home()
+    try:
+        if args.verb == "start":
+            if args.minutes <= 0 or args.artifact_minutes < 0:
+                raise ChunkError("--minutes must be > 0 and --artifact-minutes >= 0")
+            start(home, args.minutes, args.artifact_minutes, train_args, args.wheels, args.source)
+            return 0
+        if train_args:
+            raise ChunkError("train arguments after -- belong to `start`")
+        if args.verb == "poll":
+            return poll(home, args.seconds)
+        collect(home, args.dest, args.log_lines)
+        return 0
+    except (ChunkError, OSError, ValueError, subprocess.CalledProcessError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
