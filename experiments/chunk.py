@@ -63,9 +63,11 @@ def ensure_packages(wheels: Path | None, python: str = sys.executable) -> list[s
     """Install the wheels of ``wheels`` (no index, no deps) when a needed module is missing;
     returns the modules that were missing."""
     probe = "import importlib, sys\nmissing=[]\nfor m in sys.argv[1:]:\n    try: importlib.import_module(m)\n" \
-            "    except Exception: missing.append(m)\nprint(' '.join(missing))"
+            "    except Exception: missing.append(m)\nprint('MISSING:' + ' '.join(missing))"
     out = subprocess.run([python, "-c", probe, *NEEDED_MODULES], capture_output=True, text=True, check=True)
-    missing = out.stdout.split()
+    # (importing mujoco.mjx may print its own lines, e.g. about warp, to stdout)
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith("MISSING:")][-1]
+    missing = line.removeprefix("MISSING:").split()
     if missing:
         whls = sorted(wheels.glob("*.whl")) if wheels is not None and wheels.is_dir() else []
         if not whls:
