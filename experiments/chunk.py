@@ -150,9 +150,13 @@ def _readable_config(art: Path) -> bool:
     return True
 
 
-def resume_candidates(home: Path, policy_dir: Path = POLICY_DIR, shared_runs: Path = SHARED_RUNS) -> list[tuple[int, Path]]:
+def resume_candidates(home: Path, policy_dir: Path | None = None, shared_runs: Path | None = None
+                      ) -> list[tuple[int, Path]]:
     """(iteration, path) of every source a chunk could continue, newest first: this machine's
-    earlier chunk run, the policy folder's artifact, and the artifacts under ``shared_runs``."""
+    earlier chunk run, the policy folder's artifact (default ``POLICY_DIR``), and the artifacts
+    under ``shared_runs`` (default ``SHARED_RUNS``)."""
+    policy_dir = POLICY_DIR if policy_dir is None else policy_dir
+    shared_runs = SHARED_RUNS if shared_runs is None else shared_runs
     sys.path.insert(0, str(REPO / "src"))
     from stablemimic_jax.artifact import find_artifact
     found: list[tuple[int, Path]] = []

@@ -9,10 +9,19 @@ training first:
   policy.onnx, policy.json   the deployable actor (both experts + gate + blend, clips) and its metadata
   artifact/                  the compact resume artifact (<= 16 MiB a file; `train --resume <folder>`)
   config.json                the run's config
-  metrics.csv                the whole learning curve so far (up to the artifact's iteration)
-  train_log.txt              the training log, when given
-  README.md                  iterations, env steps, GPU time and the commands that made, evaluate
-                             and render it
+  metrics.csv                the whole learning curve so far (up to the artifact's iteration): the
+                             chunks' curves merged into one
+  chunks.json                one record per training chunk (date, GPU, minutes, iterations from -> to,
+                             env steps, reward per step and tracking episode length at its end)
+  train_log.txt              the training log (``--log``, or a collected chunk's log tail)
+  README.md                  iterations, env steps, GPU time, the chunk table and the commands that
+                             made, evaluate and render it
+
+A run grows in chunks (``experiments/chunk.py``): publishing a collected chunk folder (``collect
+DIR``: artifact, metrics, ``chunk.json``) onto an existing policy folder of the same run merges the
+curve (the folder's rows up to the chunk's first iteration, then the chunk's) and appends the chunk
+row; only the newest artifact is kept. A chunk that starts at iteration 0 begins a new run: the
+old curve and chunk table go.
 
 The folder is built next to the target and swapped in whole, so a failed publish leaves the old
 one; its ``eval/`` (tables of the previous policy) is dropped, since it no longer matches.
@@ -26,6 +35,7 @@ import csv
 import json
 import shutil
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -49,6 +59,41 @@ def _sum_col(header, rows, name) -> float:
         return 0.0
     i = header.index(name)
     return sum(float(r[i]) for r in rows if i < len(r) and r[i] not in ("", "nan"))
+
+
+def _last_value(header, rows, name, window: int = 10) -> float:
+    """Mean of the finite values of ``name`` over the last ``window`` rows (NaN when none)."""
+    if name not in header:
+        return float("nan")
+    i = header.index(name)
+    vals = [float(r[i]) for r in rows[-window:] if i < len(r) and r[i] not in ("", "nan")]
+    vals = [v for v in vals if v == v]
+    return sum(vals) / len(vals) if vals else float("nan")
+
+
+def merge_curves(old: tuple[list[str], list[list[str]]], new: tuple[list[str], list[list[str]]],
+                 first_new_iteration: int) -> tuple[list[str], list[list[str]]]:
+    """One continuous curve: ``old``'s rows up to ``first_new_iteration``, then ``new``'s rows
+    (a header that gained columns widens; cells a row lacks stay empty)."""
+    (oh, orows), (nh, nrows) = old, new
+    header = list(oh) + [k for k in nh if k not in oh] if oh else list(nh)
+
+    def widen(h, rows):
+        idx = {k: i for i, k in enumerate(h)}
+        return [[r[idx[k]] if k in idx and idx[k] < len(r) else "" for k in header] for r in rows]
+    it = lambda r: int(float(r[0]))  # noqa: E731 - "iteration" is the first column
+    kept = [r for r in widen(oh, orows) if it(r) <= first_new_iteration] if oh else []
+    return header, kept + [r for r in widen(nh, nrows) if it(r) > first_new_iteration]
+
+
+def _chunk_rows(chunks: list[dict]) -> str:
+    lines = ["| chunk | date | GPU | minutes | iterations | env steps | reward / step | tracking episode (steps) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for k, c in enumerate(chunks, 1):
+        lines.append(f"| {k} | {c.get('date', '?')} | {c.get('device') or '?'} | {c.get('wall_minutes', float('nan')):.1f} "
+                     f"| {c['iteration_from']} -> {c['iteration_to']} | {c['env_steps_to']:,} "
+                     f"| {c.get('reward_per_step', float('nan')):+.4f} | {c.get('tracking_episode_length', float('nan')):.1f} |")
+    return "\n".join(lines)
 
 
 def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None, log: Path | None = None) -> Path:
@@ -78,8 +123,27 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
         header, rows = ([], [])
         if (run / "metrics.csv").is_file():
             header, rows = _metrics_rows(run / "metrics.csv", iteration)
+        # ---- chunks: this source continues the folder's run from `first` (0: a new run)
+        chunk = json.loads((run / "chunk.json").read_text()) if (run / "chunk.json").is_file() else None
+        old_chunks = json.loads((out / "chunks.json").read_text()) if (out / "chunks.json").is_file() else []
+        first = int(chunk["iteration_from"]) if chunk else (int(float(rows[0][0])) - 1 if rows else 0)
+        if first > 0 and (out / "metrics.csv").is_file():
+            header, rows = merge_curves(_metrics_rows(out / "metrics.csv", first), (header, rows), first)
+        chunks = [c for c in old_chunks if c["iteration_to"] <= first] if first > 0 else []
+        chunk = dict(chunk or {"date": time.strftime("%Y-%m-%d"), "device": device, "iteration_from": first,
+                               "wall_minutes": _sum_col(header, [r for r in rows if int(float(r[0])) > first],
+                                                        "time/iteration_s") / 60.0},
+                     iteration_to=iteration, env_steps_to=env_steps,
+                     reward_per_step=_last_value(header, rows, "rollout/reward"),
+                     tracking_episode_length=_last_value(header, rows, "episode/length_tracking"))
+        chunk["device"] = chunk.get("device") or device
+        chunks.append(chunk)
+        (tmp / "chunks.json").write_text(json.dumps(chunks, indent=2))
+        if header:
             with open(tmp / "metrics.csv", "w", newline="") as f:
                 csv.writer(f).writerows([header] + rows)
+        if log is None and (run / "train_log_tail.txt").is_file():
+            log = run / "train_log_tail.txt"
         if log is not None:
             shutil.copy(log, tmp / "train_log.txt")
         iter_min = _sum_col(header, rows, "time/iteration_s") / 60.0
@@ -98,6 +162,13 @@ on {cfg['ppo']['num_envs']} envs, {device}.
 | training time | {iter_min:.1f} min of rollout + update{('; ' + gpu) if gpu else ''} |
 | command motions | {motions} |
 | get-up motions | {getups} (cut into fall-to-stand segments: `segment_getups={cfg.get('segment_getups')}`) |
+
+## Chunks
+
+The run grows across short GPU stretches (`python -m experiments.chunk`); reward per step and
+tracking episode length are means over the chunk's last 10 logged iterations.
+
+{_chunk_rows(chunks)}
 
 This is an early point of a 30,000-iteration run, published so that the whole pipeline can be
 evaluated, rendered and continued without training first. Its tables are in `eval/`.

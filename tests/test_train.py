@@ -704,8 +704,8 @@ def test_published_policy_folder(tiny, tmp_path):
     T.train(dataclasses.replace(cfg, iterations=1), run, trainer=tr, tensorboard=False)
     pol = tmp_path / "policies" / "moe_test"
     assert publish_policy.main([str(run), "--out", str(pol), "--device", "CPU"]) == 0
-    assert sorted(p.name for p in pol.iterdir()) == ["README.md", "artifact", "config.json", "metrics.csv",
-                                                     "policy.json", "policy.onnx"]
+    assert sorted(p.name for p in pol.iterdir()) == ["README.md", "artifact", "chunks.json", "config.json",
+                                                     "metrics.csv", "policy.json", "policy.onnx"]
     assert all(f.stat().st_size <= 16 * 2**20 for f in pol.rglob("*") if f.is_file())
     assert "| iterations | 1 " in (pol / "README.md").read_text()
     assert resume_source(pol).kind == "artifact" and resume_source(pol).iteration == 1
@@ -721,3 +721,143 @@ def test_published_policy_folder(tiny, tmp_path):
     assert publish_policy.main([str(run), "--out", str(pol), "--device", "CPU"]) == 0
     assert not (pol / "eval").exists() and (pol / "policy.onnx").is_file()
     assert publish_policy.main([str(tmp_path / "nothing"), "--out", str(pol)]) == 2
+
+
+# ---------------------------------------------------------------------------------- chunks
+def test_artifact_clock_writes_between_checkpoints(tiny, tmp_path, capsys):
+    """--artifact-minutes: the compact artifact follows the clock, not only the checkpoints."""
+    cfg, tr = tiny
+    run = tmp_path / "run"
+    T.train(dataclasses.replace(cfg, iterations=2), run, trainer=tr, tensorboard=False, artifact_minutes=1e-9)
+    out = capsys.readouterr().out
+    assert re.search(r"^artifact at iteration 1 \(.*\): written in [\d.]+s$", out, re.M), out
+    assert C.complete_checkpoints(run)[-1].name == "ckpt_00000002"  # checkpoint_every=0: only the end
+    assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000002"]
+    assert json.loads((run / "artifact" / "manifest.json").read_text())["iteration"] == 2
+    # without the clock, no artifact between checkpoints
+    T.train(dataclasses.replace(cfg, iterations=2), tmp_path / "run2", trainer=tr, tensorboard=False)
+    assert "artifact at iteration" not in capsys.readouterr().out
+
+
+def test_chunk_start_poll_collect_then_resume_bit_identical(tiny, tmp_path, capsys):
+    """The chunk runner: a detached `train` from frozen code, polled, collected into <= 8 files of
+    <= 16 MiB; the collected folder resumes exactly like the run's own artifact."""
+    from experiments import chunk
+
+    cfg, tr = tiny
+    home = tmp_path / "home"
+    run = home / "runs" / "tiny"
+    args = ["moe", "--preset", "smoke", "--iterations", "2", "--out", str(run), "--no-tensorboard",
+            "--set", *TINY, "clip_frames=300", "checkpoint_every=0", *_motion_args()]
+    job = chunk.start(home, minutes=30, artifact_minutes=2, train_args=args)
+    assert Path(job["code"]).parent == home and (Path(job["code"]) / ".frozen").is_file()
+    assert os.getsid(job["pid"]) != os.getsid(0)  # its own process session: detached from ours
+    with pytest.raises(chunk.ChunkError, match="already running"):
+        chunk.start(home, minutes=30, artifact_minutes=2, train_args=args)
+    assert chunk.poll(home, 900) == 0
+    out = capsys.readouterr().out
+    assert "chunk finished (exit 0)" in out and "last progress: it 2/2" in out, out
+    assert "newest artifact: iteration 2" in out
+    log = (home / "train_log.txt").read_text()
+    assert "--compile-cache" in log and "saved " in log
+    assert any((home / "jax_cache").iterdir())  # the persistent compilation cache was filled
+
+    dest = tmp_path / "collected"
+    files = chunk.collect(home, dest)
+    names = sorted(str(p.relative_to(dest)) for p in files)
+    assert len(files) <= 8 and all(p.stat().st_size <= 16 * 2**20 for p in files)
+    assert {"artifact/manifest.json", "metrics.csv", "config.json", "train_log_tail.txt", "chunk.json"} <= set(names)
+    info = json.loads((dest / "chunk.json").read_text())
+    assert (info["iteration_from"], info["iteration_to"]) == (0, 2) and info["env_steps_to"] == 3 * 16
+
+    # resume from the collected folder == resume from the original run's artifact, bit for bit
+    assert C.resume_source(dest).kind == "artifact" and C.resume_source(dest).iteration == 2
+    a, b = A.restore_artifact(run / "artifact", tr), A.restore_artifact(dest, tr)
+    ts_a, m_a = tr.update(*tr.rollout(a))
+    ts_b, m_b = tr.update(*tr.rollout(b))
+    _assert_equal_trees(ts_a, ts_b)
+    _assert_equal_trees(m_a, m_b)
+    # and through the CLI's config path into a fresh run folder
+    parsed = cli._parser().parse_args(["--resume", str(dest), "--iterations", "3", "--out", str(tmp_path / "fresh")])
+    resumed = cli.build_config(parsed)
+    assert resumed.ppo == cfg.ppo and resumed.iterations == 3
+    done = T.train(dataclasses.replace(cfg, iterations=3), tmp_path / "fresh", resume=dest, trainer=tr,
+                   tensorboard=False)
+    _assert_equal_trees(_stored(done), _stored(ts_b))
+
+
+def test_chunk_continues_the_newest_readable_source(tiny, tmp_path, monkeypatch):
+    """Without train args a chunk continues the newest of this machine's run, the policy folder and
+    ../shared/runs (whose config the code must read); with none, a fresh run on the 14 clips."""
+    from experiments import chunk
+
+    cfg, tr = tiny
+    run = tmp_path / "run"
+    T.train(dataclasses.replace(cfg, iterations=1), run, trainer=tr, tensorboard=False)
+    policy, shared, home = tmp_path / "policies" / "moe_lafan", tmp_path / "shared_runs", tmp_path / "home"
+    shutil.copytree(run / "artifact", policy / "artifact")
+
+    def copy_with(dst: Path, iteration: int, **cfg_edit):
+        shutil.copytree(run / "artifact", dst / "artifact")
+        man = json.loads((dst / "artifact" / "manifest.json").read_text())
+        man["iteration"] = iteration
+        man["config"].update(cfg_edit)
+        (dst / "artifact" / "manifest.json").write_text(json.dumps(man))
+
+    copy_with(shared / "newer", 7)
+    copy_with(shared / "newest_but_foreign", 9, no_such_field=1)  # not this code's config
+    found = chunk.resume_candidates(home, policy, shared)
+    assert [(it, p.name) for it, p in found] == [(7, "newer"), (1, "moe_lafan")]
+    monkeypatch.setattr(chunk, "POLICY_DIR", policy)
+    monkeypatch.setattr(chunk, "SHARED_RUNS", shared)
+    assert chunk.default_train_args(home) == ["--resume", str((shared / "newer").resolve()),
+                                              "--out", str(home / "runs" / "moe_lafan")]
+    monkeypatch.setattr(chunk, "SHARED_RUNS", tmp_path / "none")
+    monkeypatch.setattr(chunk, "POLICY_DIR", tmp_path / "none")
+    if LAFAN.is_dir():
+        monkeypatch.setenv("STABLEMIMIC_LAFAN_DIR", str(LAFAN))
+        fresh = chunk.default_train_args(home)
+        assert fresh[0] == "moe" and len(fresh[fresh.index("--motions") + 1:fresh.index("--getup-motions")]) == 8
+    monkeypatch.setenv("STABLEMIMIC_LAFAN_DIR", str(tmp_path / "nothing"))
+    with pytest.raises(chunk.ChunkError, match="expected the 8 dance and 6 get-up"):
+        chunk.default_train_args(home)
+
+
+def test_publish_merges_chunks_into_one_curve(tiny, tmp_path):
+    """Two chunks of one run published in turn: one continuous metrics.csv, one chunk row each, the
+    newest artifact only; a chunk from iteration 0 starts the table again."""
+    pytest.importorskip("onnx")
+    from experiments import publish_policy
+
+    cfg, tr = tiny
+    run = tmp_path / "run"
+    T.train(dataclasses.replace(cfg, iterations=1), run, trainer=tr, tensorboard=False)
+
+    def as_chunk(src_run: Path, dst: Path, frm: int, to: int, device: str) -> Path:
+        shutil.copytree(src_run / "artifact", dst / "artifact")
+        shutil.copy(src_run / "metrics.csv", dst / "metrics.csv")
+        (dst / "chunk.json").write_text(json.dumps({"date": "2026-12-17", "device": device, "wall_minutes": 1.5,
+                                                    "iteration_from": frm, "iteration_to": to,
+                                                    "env_steps_to": 0}))
+        return dst
+
+    pol = tmp_path / "policies" / "moe_lafan"
+    assert publish_policy.main([str(as_chunk(run, tmp_path / "c1", 0, 1, "GPU-A")), "--out", str(pol)]) == 0
+    run2 = tmp_path / "run2"
+    T.train(dataclasses.replace(cfg, iterations=2), run2, resume=pol, trainer=tr, tensorboard=False)
+    assert [r.split(",")[0] for r in (run2 / "metrics.csv").read_text().splitlines()[1:]] == ["2"]
+    assert publish_policy.main([str(as_chunk(run2, tmp_path / "c2", 1, 2, "GPU-B")), "--out", str(pol)]) == 0
+    rows = (pol / "metrics.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2"]
+    assert rows[1] == (run / "metrics.csv").read_text().splitlines()[1]
+    chunks = json.loads((pol / "chunks.json").read_text())
+    assert [(c["iteration_from"], c["iteration_to"], c["device"]) for c in chunks] == [(0, 1, "GPU-A"), (1, 2, "GPU-B")]
+    assert chunks[1]["env_steps_to"] == TR.env_steps_of(tr.restore(run2))
+    readme = (pol / "README.md").read_text()
+    assert "| 1 | 2026-12-17 | GPU-A | 1.5 | 0 -> 1 |" in readme and "| 2 | 2026-12-17 | GPU-B | 1.5 | 1 -> 2 |" in readme
+    assert json.loads((pol / "artifact" / "manifest.json").read_text())["iteration"] == 2
+    assert len([p for p in pol.iterdir() if p.name.startswith("artifact")]) == 1
+    # a new run (from iteration 0) replaces the curve and the table
+    assert publish_policy.main([str(as_chunk(run, tmp_path / "c3", 0, 1, "GPU-C")), "--out", str(pol)]) == 0
+    assert [c["device"] for c in json.loads((pol / "chunks.json").read_text())] == ["GPU-C"]
+    assert [r.split(",")[0] for r in (pol / "metrics.csv").read_text().splitlines()[1:]] == ["1"]
