@@ -71,7 +71,7 @@ def _check_horizon(cfg: TrainConfig, iteration: int, where) -> None:
 
 def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLike | None = None,
           trainer: Trainer | None = None, tensorboard: bool = True, stream=None,
-          max_minutes: float | None = None) -> TrainingState:
+          max_minutes: float | None = None, artifact_minutes: float | None = None) -> TrainingState:
     """Run (or continue from ``resume``) up to ``cfg.iterations``; returns the final state.
 
     ``resume``: a run folder (its newest readable complete checkpoint; an unreadable one is
@@ -79,7 +79,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
     folder holding ``artifact/`` and no ``checkpoints/``; env states re-reset, see
     ``stablemimic_jax.runs.artifact``). ``metrics.csv`` / TensorBoard are cut back to the restored
     iteration. ``max_minutes``: stop after the iteration that passes this wall time (from the
-    start of the call) with a checkpoint, so long runs go in chunks.
+    start of the call) with a checkpoint, so long runs go in chunks. ``artifact_minutes``: also
+    write the compact resume artifact every that many minutes of wall time (besides the one with
+    every checkpoint), so a machine taken back loses at most that much training.
 
     Every checkpoint is followed by the compact artifact ``<run>/artifact/``. Nothing non-finite
     is ever saved. Stops by exception:
@@ -94,7 +96,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
     validate_config(cfg)
     trainer = trainer or Trainer(cfg)
     with StopSignals() as stop:  # from here on (restore / init compile included)
-        return _train(cfg, Path(out_dir), resume, trainer, tensorboard, stream, max_minutes, stop)
+        return _train(cfg, Path(out_dir), resume, trainer, tensorboard, stream, max_minutes, stop,
+                      artifact_minutes)
 
 
 @dataclasses.dataclass
@@ -110,10 +113,11 @@ class _Run:
     last_saved: Path | None = None    # the newest checkpoint written or restored
     saved_it: int | None = None       # the iteration of last_saved
     ran: int = 0                      # iterations run by this call
+    artifact_t: float = 0.0           # the artifact clock: last artifact written (or the loop's start)
 
 
 def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboard: bool, stream,
-           max_minutes: float | None, stop: StopSignals) -> TrainingState:
+           max_minutes: float | None, stop: StopSignals, artifact_minutes: float | None = None) -> TrainingState:
     """The loop as named phases: start (resume or init), then per iteration: iterate (timed
     rollout + update), guard (non-finite), log, save or stop."""
     run = _Run(cfg, run_dir, trainer, stream, time.perf_counter())
@@ -123,6 +127,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
         print(f"metrics.csv: dropped {logger.dropped_rows} row(s) logged after iteration {run.it}", file=stream,
               flush=True)
     guard = NonfiniteGuard(cfg.max_nonfinite, stream)
+    run.artifact_t = time.perf_counter()
     try:
         while run.it < cfg.iterations:
             _refuse_stop_before_first(run, stop)
@@ -130,7 +135,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
             progressed = _guard(run, ts, metrics, guard)
             if progressed and (run.it % cfg.log_every == 0 or run.it == cfg.iterations):
                 _log(run, logger, ts, metrics, times, guard)
-            if _save_or_stop(run, ts, progressed, max_minutes, stop):
+            if _save_or_stop(run, ts, progressed, max_minutes, stop, artifact_minutes):
                 break
     finally:
         logger.close()
@@ -239,9 +244,10 @@ def _log(run: _Run, logger: RunLogger, ts, metrics, times, guard: NonfiniteGuard
     logger.log(run.it, env_steps_of(ts), m)
 
 
-def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, stop: StopSignals) -> bool:
-    """Checkpoint + artifact when due, out of time or stopping; Interrupted on a signal; True
-    when the time budget is spent (the loop ends)."""
+def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, stop: StopSignals,
+                  artifact_minutes: float | None = None) -> bool:
+    """Checkpoint + artifact when due, out of time or stopping (else the artifact alone when its
+    clock says so); Interrupted on a signal; True when the time budget is spent (the loop ends)."""
     cfg, it, stream = run.cfg, run.it, run.stream
     out_of_time = max_minutes is not None and time.perf_counter() - run.t0 > 60.0 * max_minutes
     stopping = stop.signum is not None
@@ -251,6 +257,13 @@ def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, st
         art = save_artifact(run.run_dir, ts, cfg)
         print(f"saved {path} (+ {art.name}/)", file=stream, flush=True)
         run.last_saved, run.saved_it = path, it
+        run.artifact_t = time.perf_counter()
+    elif artifact_minutes and progressed and time.perf_counter() - run.artifact_t >= 60.0 * artifact_minutes:
+        tw = time.perf_counter()
+        art = save_artifact(run.run_dir, ts, cfg)
+        run.artifact_t = time.perf_counter()
+        print(f"artifact at iteration {it} ({art}, every {artifact_minutes:g} min): written in "
+              f"{run.artifact_t - tw:.2f}s", file=stream, flush=True)
     if stopping:
         name = signal.Signals(stop.signum).name
         print(f"stopped by {name} at iteration {it}: {run.last_saved} is the checkpoint to continue from; "
