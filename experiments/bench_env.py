@@ -21,9 +21,9 @@ import time
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from stablemimic_jax.env import G1Env
+from stablemimic_jax.physics import mjx  # imported quietly (no warp notice)
 from stablemimic_jax.config import make_config
 from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS
 from stablemimic_jax.trainer import load_libraries

@@ -19,9 +19,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
-from mujoco.mjx._src import collision_driver
 
+from stablemimic_jax.physics import mjx  # first: mujoco.mjx imported without the warp notice
+from mujoco.mjx._src import collision_driver  # noqa: I001
 from stablemimic_jax import g1
 
 

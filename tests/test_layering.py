@@ -66,3 +66,27 @@ def test_a_config_written_before_the_split_still_loads():
 
     params = jax.eval_shape(N.make_networks(cfg.actor, layout=layout).init, jax.random.PRNGKey(0))
     assert (N.param_count(params["actor"]), N.param_count(params["critic"])) == (1_298_301, 896_001)
+
+
+def test_no_warp_notice_unless_warp_is_asked_for():
+    """mujoco.mjx prints two "Failed to import warp" lines at import on a machine without Warp;
+    the package keeps them quiet and shows them only for ``physics_impl="warp"``."""
+    import importlib.util
+
+    import pytest
+
+    if importlib.util.find_spec("warp") is not None:
+        pytest.skip("NVIDIA Warp is installed here: there is no notice to hide")
+    code = ("import stablemimic_jax.env, stablemimic_jax.trainer, stablemimic_jax.evaluation, stablemimic_jax.render\n"
+            "import mujoco\n"
+            "from stablemimic_jax import g1, physics\n"
+            "print('IMPORTED', flush=True)\n"
+            "try:\n"
+            "    physics.put_model(mujoco.MjModel.from_xml_path(str(g1.scene_xml())), impl='warp')\n"
+            "except ValueError as e:\n"
+            "    print('WARP-ERROR', e)\n")
+    r = _run(code)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Failed to import" not in r.stdout.split("IMPORTED")[0] + r.stderr, r.stdout + r.stderr
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("WARP-ERROR")]
+    assert line and "physics_impl=warp needs NVIDIA Warp" in line[0] and "Failed to import warp" in line[0], r.stdout

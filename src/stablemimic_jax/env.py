@@ -37,7 +37,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from stablemimic_jax import g1
 from stablemimic_jax import math as M
@@ -49,6 +48,7 @@ from stablemimic_jax.features import (command_features, critic_body_features, lo
                                       robot_geom_extent, robot_view)
 from stablemimic_jax.kernels import KERNEL_TERMS, pose_similarity, relative_ref_positions, tracking_kernel
 from stablemimic_jax.motion import MotionLibrary, ReferenceFrame
+from stablemimic_jax.physics import mjx  # imported quietly (no "Failed to import warp" without physics_impl=warp)
 from stablemimic_jax.randomization import Randomization, perturbed_qpos_qvel, randomized_model, sample_randomization
 from stablemimic_jax.robot import RobotSpec
 from stablemimic_jax.sampler import BinTable, SamplerState, bin_probabilities, sample_frame

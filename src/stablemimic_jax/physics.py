@@ -9,13 +9,27 @@ The env picks the MJX implementation from ``EnvConfig.physics_impl``.
 
 from __future__ import annotations
 
+import contextlib
+import io
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+
+def _import_mjx_quietly():
+    """``mujoco.mjx`` prints "Failed to import warp" / "... mujoco_warp" on stdout at import on a
+    machine without NVIDIA Warp. That is only news for ``physics_impl="warp"``: the lines are
+    kept (``WARP_IMPORT_MESSAGE``) and shown by ``put_model(impl="warp")``."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx as m
+    return m, buf.getvalue().strip()
+
+
+mjx, WARP_IMPORT_MESSAGE = _import_mjx_quietly()  # env.py / randomization.py import mjx from here
 
 IMPLS = ("jax", "warp")
 
@@ -33,6 +47,11 @@ class Contacts(NamedTuple):
 def put_model(mj_model: mujoco.MjModel, impl: str = "jax") -> mjx.Model:
     if impl not in IMPLS:
         raise ValueError(f"physics impl must be one of {IMPLS}, got {impl!r}")
+    if impl == "warp" and WARP_IMPORT_MESSAGE:
+        from mujoco.mjx import warp as mjx_warp
+        if not mjx_warp.WARP_INSTALLED:
+            raise ValueError("env.physics_impl=warp needs NVIDIA Warp, which did not import here ("
+                             + "; ".join(WARP_IMPORT_MESSAGE.splitlines()) + ")")
     return mjx.put_model(mj_model, impl=impl)
 
 

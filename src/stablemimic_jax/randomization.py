@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from flax import struct
-from mujoco import mjx
 
 from stablemimic_jax import math as M
 from stablemimic_jax.config import RandomizationConfig, ResetConfig
+from stablemimic_jax.physics import mjx  # imported quietly (see physics._import_mjx_quietly)
 
 
 @struct.dataclass
