@@ -26,7 +26,10 @@ Writes to DIR: ``tracking_table.{md,csv,tex}``, ``recovery_table.{md,csv,tex}``,
 ``recovery_by_direction.{md,csv,tex}`` (each with the paper's MoE and BeyondMimic rows, "paper
 (reported)", as far as ``evaluation.PAPER_ROWS`` knows them), ``summary.json`` (every number),
 ``figures.json`` (the data of every plot), ``per_trial/*.{csv,json}``, ``trajectories/*.npz``
-(body positions per frame), ``plots/*.png``.
+(body positions per frame), ``plots/*.png``. They are written into a fresh folder beside DIR and
+swapped in whole when the evaluation is complete, so DIR never mixes two evaluations (an earlier
+evaluation's DIR is replaced; a DIR holding other files is refused), and only the tables this call
+computed are printed. An unwritable DIR is one ``error:`` line and exit 2 before any rollout.
 """
 
 from __future__ import annotations
@@ -41,7 +44,10 @@ import argparse  # noqa: E402
 import csv  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
+import secrets  # noqa: E402
+import shutil  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
@@ -345,6 +351,43 @@ def _error(msg: object) -> int:
     return 2
 
 
+# What an evaluation writes into --out: a folder holding only these (or nothing) is replaced whole.
+EVAL_TABLES = ("tracking_table", "recovery_table", "recovery_by_direction")
+EVAL_ENTRIES = {"summary.json", "figures.json", "per_trial", "trajectories", "plots", "MUJOCO_LOG.TXT",
+                *(f"{t}.{ext}" for t in EVAL_TABLES for ext in ("md", "csv", "tex"))}
+
+
+def _check_out(out: Path) -> None:
+    """Before any rollout: ``--out`` must be a new, empty or earlier evaluation folder (replaced
+    whole at the end), and its parent writable (the fresh folder is built beside it)."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in EVAL_ENTRIES)
+        if foreign:
+            raise ValueError(f"--out {out}: holds files that are not an evaluation's ({', '.join(foreign[:5])}"
+                             f"{', ...' if len(foreign) > 5 else ''}); give a new or empty folder, or an earlier "
+                             "evaluation's folder (it is replaced whole)")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = Path(tempfile.mkdtemp(prefix=f".{out.name}.write-test-", dir=out.parent))
+        probe.rmdir()
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+
+
+def _swap_in(tmp: Path, out: Path) -> None:
+    """Replace ``out`` by the complete ``tmp`` (as publish_policy does): rename the old one away,
+    rename ``tmp`` to ``out``, delete the old one."""
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.eval-old-{os.getpid()}-{secrets.token_hex(3)}"
+        os.rename(out, old)
+    os.rename(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True,
@@ -384,14 +427,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--max-seconds must exceed the push onset {ev.PUSH_ONSET_S:g} s + the push duration "
                              f"{ev.PUSH_DURATION_S:g} s")
         refs = ev.load_references(args.motions)
+        final: Path = args.out.resolve()
+        _check_out(final)
     except (OSError, RuntimeError, ValueError) as e:
         return _error(e)
     if form == "onnx" and (info["obs_clip"] is None or info["action_clip"] is None):
         print(f"warning: {resolved} has no observation and/or action Clip node (exported before clipping); "
               "evaluated as it is", file=sys.stderr)
-    out: Path = args.out.resolve()
-    for sub in ("per_trial", "trajectories", "plots"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
+    # Everything is written into a fresh folder beside --out and swapped in whole at the end: no
+    # table of an earlier evaluation is ever left beside (or printed as) this one's.
+    try:
+        out = Path(tempfile.mkdtemp(prefix=f".{final.name}.eval-tmp-", dir=final.parent))
+        for sub in ("per_trial", "trajectories", "plots"):
+            (out / sub).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return _error(f"--out {final}: cannot write there ({e.strerror or e})")
+    try:
+        return _evaluate(args, ev, form, info, resolved, refs, out, final, t0)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)  # gone already after the swap; else a failed run's
+
+
+def _evaluate(args, ev, form, info, resolved, refs, out: Path, final: Path, t0: float) -> int:
     policy_spec = str(Path(resolved).resolve()) if form != "builtin" else resolved
     summary = {"policy": str(args.policy), "policy_file": policy_spec if form != "builtin" else None,
                "policy_name": args.policy_name, "policy_info": info, "protocol": args.protocol,
@@ -434,20 +491,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     n_div = sum(summary[k]["diverged"] for k in ("tracking", "recovery") if k in summary)
     n_all = len(summary.get("tracking", {}).get("clips", [])) + len(summary.get("recovery", {}).get("trials", []))
     summary["diverged"] = n_div
-    log = out / "MUJOCO_LOG.TXT"
-    summary["mujoco_log"] = str(log) if log.exists() else None  # MuJoCo writes it only when it warns
+    log = final / "MUJOCO_LOG.TXT"  # where it will be after the swap
+    summary["mujoco_log"] = str(log) if (out / log.name).exists() else None  # MuJoCo writes it only when it warns
     summary["wall_s"] = time.perf_counter() - t0
-    (out / "summary.json").write_text(dump_json(summary) + "\n")
-    (out / "figures.json").write_text(dump_json(figs) + "\n")
-    plots(figs, out / "plots")
-    for name in ("tracking_table.md", "recovery_table.md", "recovery_by_direction.md"):
-        if (out / name).exists():
-            print((out / name).read_text())
+    try:
+        (out / "summary.json").write_text(dump_json(summary) + "\n")
+        (out / "figures.json").write_text(dump_json(figs) + "\n")
+        plots(figs, out / "plots")
+        _swap_in(out, final)
+    except OSError as e:
+        return _error(f"--out {final}: cannot write there ({e.strerror or e})")
+    computed = [t for t, p in (("tracking_table", "tracking"), ("recovery_table", "recovery"),
+                               ("recovery_by_direction", "recovery")) if p in summary]
+    for name in computed:  # only the tables this call computed (the folder holds no others)
+        print((final / f"{name}.md").read_text())
     if n_div:
         print(f"warning: {n_div} of {n_all} rollouts diverged (marked 'diverged' in the tables and summary.json, "
               f"counted as failures, left out of the means; reasons in per_trial/"
-              + (f", MuJoCo's log {log}" if log.exists() else "") + ")", file=sys.stderr)
-    print(f"wrote {out} in {summary['wall_s']:.1f} s")
+              + (f", MuJoCo's log {log}" if summary["mujoco_log"] else "") + ")", file=sys.stderr)
+    print(f"wrote {final} in {summary['wall_s']:.1f} s")
     return 0
 
 

@@ -5,6 +5,7 @@ output folder, export refuses non-finite parameters, deployment clips come from 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -498,3 +499,51 @@ def test_history_2_policy_exports_checks_and_evaluates(stand, tmp_path, capfd):
     assert eval_cli.main(["--policy", str(path), "--out", str(out), "--protocol", "tracking", *FAST]) == 2
     assert "observation.history 4" in _one_error_line(capfd)
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- issue 21: --out
+def test_evaluations_into_one_folder_never_mix(tmp_path, capfd):
+    """Issue 21.2: a recovery eval, then a tracking eval into the same --out: the folder is the
+    tracking eval's alone (no stale recovery table beside a summary without recovery), and only
+    the tracking table is printed. A folder holding other files is refused, untouched."""
+    out = tmp_path / "eval"
+    assert eval_cli.main(["--policy", "zero", "--out", str(out), "--protocol", "recovery", *FAST]) == 0
+    assert (out / "recovery_table.md").is_file() and (out / "per_trial" / "recovery_trials.json").is_file()
+    capfd.readouterr()
+    assert eval_cli.main(["--policy", "zero", "--out", str(out), "--protocol", "tracking", *FAST]) == 0
+    cap = capfd.readouterr()
+    assert "Complete-sequence tracking" in cap.out and "Recovery from" not in cap.out
+    assert "recovery" not in json.loads((out / "summary.json").read_text())
+    left = sorted(p.name for p in out.rglob("*recovery*"))
+    assert left == [], left
+    assert (out / "tracking_table.md").is_file()
+    assert [p.name for p in tmp_path.iterdir()] == ["eval"]  # no temporary folder left beside it
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    assert eval_cli.main(["--policy", "zero", "--out", str(mine), "--protocol", "tracking", *FAST]) == 2
+    assert "holds files that are not an evaluation's (notes.txt)" in _one_error_line(capfd)
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
+@pytest.mark.parametrize("where", ["sys", "under_a_file"])
+def test_unwritable_out_is_one_error_line_before_any_rollout(where, tmp_path, capfd, monkeypatch):
+    """Issue 21.3: ``--out /sys/x`` or a path under a file: one ``error:`` line, exit 2, and no
+    rollout started."""
+    if where == "sys":
+        if not Path("/sys").is_dir():
+            pytest.skip("no /sys here")
+        out = Path("/sys/x")
+    else:
+        (tmp_path / "file").write_text("x")
+        out = tmp_path / "file" / "eval"
+    from stablemimic_jax import eval_pool
+
+    def no_rollout(*a, **k):
+        raise AssertionError("a rollout started")
+    monkeypatch.setattr(eval_pool, "run_tasks", no_rollout)
+    capfd.readouterr()
+    assert eval_cli.main(["--policy", "zero", "--out", str(out), "--protocol", "tracking", *FAST]) == 2
+    line = _one_error_line(capfd)
+    assert line.startswith(f"error: --out {out}: cannot write there"), line
