@@ -77,7 +77,7 @@ def test_no_warp_notice_unless_warp_is_asked_for():
 
     if importlib.util.find_spec("warp") is not None:
         pytest.skip("NVIDIA Warp is installed here: there is no notice to hide")
-    code = ("import stablemimic_jax.env, stablemimic_jax.trainer, stablemimic_jax.evaluation, stablemimic_jax.render\n"
+    code = ("import stablemimic_jax.export, stablemimic_jax.train, stablemimic_jax.evaluation, stablemimic_jax.render\n"
             "import mujoco\n"
             "from stablemimic_jax import g1, physics\n"
             "print('IMPORTED', flush=True)\n"

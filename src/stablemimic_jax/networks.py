@@ -49,8 +49,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.training.acme import running_statistics
 
+from stablemimic_jax import physics as _physics  # noqa: F401  first: brax imports mujoco.mjx (quietly here)
+from brax.training.acme import running_statistics  # noqa: E402, I001
 from stablemimic_jax.obs import LAYOUT, ObsLayout
 
 Params = Mapping[str, Any]
