@@ -90,3 +90,15 @@ def test_no_warp_notice_unless_warp_is_asked_for():
     assert "Failed to import" not in r.stdout.split("IMPORTED")[0] + r.stderr, r.stdout + r.stderr
     line = [ln for ln in r.stdout.splitlines() if ln.startswith("WARP-ERROR")]
     assert line and "physics_impl=warp needs NVIDIA Warp" in line[0] and "Failed to import warp" in line[0], r.stdout
+
+
+def test_pytest_settings_print_the_slowest_and_hide_orbax_unraisables():
+    """Issue 21.4 / the suite's time: `pytest -q` (the README's command, CI's) lists the 15
+    slowest tests, knows the `slow` marker, and filters the unraisable-exception warnings of
+    garbage-collected orbax read coroutines, so it ends on its summary."""
+    import tomllib
+
+    ini = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert "--durations=15" in ini["addopts"].split()
+    assert any(m.startswith("slow:") for m in ini["markers"])
+    assert any("PytestUnraisableExceptionWarning" in f and "coroutine" in f for f in ini["filterwarnings"])

@@ -74,6 +74,49 @@ def short_reason(e: BaseException, limit: int = 240) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
+# ====================================================================== orbax, with its event loops closed properly
+def _run_sync_draining(coro):
+    """orbax's ``asyncio_utils._run_sync_via_new_loop`` (a fresh event loop per save / restore),
+    except that the loop is closed only once its tasks are done. orbax closes the loop as soon as
+    the first read fails, leaving every other read's task pending in a closed loop; those then
+    die one by one at garbage collection, each with a page of traceback ("Exception ignored in:
+    <coroutine ...>", "Event loop is closed", GeneratorExit): thousands of lines for one damaged
+    checkpoint. Here the other reads finish (or fail, their errors collected) first, then the
+    loop's async generators are shut down and the loop is closed; the first error is raised."""
+    import asyncio
+
+    loop = asyncio.new_event_loop()
+    try:
+        asyncio.set_event_loop(loop)
+        return loop.run_until_complete(coro)
+    finally:
+        try:
+            pending = [t for t in asyncio.all_tasks(loop) if not t.done()]
+            if pending:
+                _, late = loop.run_until_complete(asyncio.wait(pending, timeout=120.0))
+                for t in late:  # a read that hangs: cancel it rather than hang here
+                    t.cancel()
+                if late:
+                    loop.run_until_complete(asyncio.gather(*late, return_exceptions=True))
+                for t in pending:  # retrieved: no "Task exception was never retrieved"
+                    if not t.cancelled():
+                        t.exception()
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        finally:
+            asyncio.set_event_loop(None)
+            loop.close()
+
+
+def _orbax():
+    """``orbax.checkpoint``, its fresh-loop runner replaced by ``_run_sync_draining`` (once)."""
+    import orbax.checkpoint as ocp
+    from orbax.checkpoint._src import asyncio_utils
+
+    if getattr(asyncio_utils, "_run_sync_via_new_loop", None) is not _run_sync_draining:
+        asyncio_utils._run_sync_via_new_loop = _run_sync_draining
+    return ocp
+
+
 # ====================================================================== small file helpers
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``path`` through a hidden tmp file + os.replace; errors name ``path`` itself."""
@@ -260,7 +303,7 @@ def checkpoint_iteration(path: str | os.PathLike) -> int:
 
 
 def _restore_one(ck: Path, target):
-    import orbax.checkpoint as ocp
+    ocp = _orbax()
 
     saved_paths = _sidecar(ck).get("leaf_paths")
     paths = leaf_paths(target)
@@ -295,7 +338,7 @@ def restore_checkpoint(path: str | os.PathLike, target):
 
 
 def _deployable_from_checkpoint(ck: Path):
-    import orbax.checkpoint as ocp
+    ocp = _orbax()
 
     meta = _sidecar(ck)
     cfg = config_from_dict(meta["config"])
