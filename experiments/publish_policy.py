@@ -68,7 +68,7 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
     tmp.mkdir(parents=True)
     try:
         shutil.copytree(art, tmp / "artifact")
-        (tmp / "config.json").write_text(json.dumps(cfg, indent=2))
+        (tmp / "config.json").write_text(json.dumps({"run_id": manifest.get("run_id"), **cfg}, indent=2))
         kind, params, norm, tau = load_checkpoint_params(tmp)
         train_cfg = config_from_dict(cfg)
         obs_clip, action_clip = export.deploy_clips(train_cfg)

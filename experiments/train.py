@@ -19,7 +19,9 @@ plan is printed first: envs, iterations and a rough time / memory estimate.
 
 ``--resume PATH`` continues a run with its saved config (``--iterations``, ``--max-minutes``,
 ``--set`` and ``--out`` still apply; ``--iterations`` below the run's iteration is an error),
-writing into the same run folder unless ``--out`` is given. PATH: a run folder (its newest
+writing into the same run folder unless ``--out`` is given (an ``--out`` holding another run, i.e.
+another run id, is refused: only the run's own folder, an empty one or one holding the same run are
+written to; a finished run with no larger ``--iterations`` is "nothing to do"). PATH: a run folder (its newest
 readable complete checkpoint: exact), one checkpoint dir, or a resume artifact (an ``artifact/``
 folder, or a folder holding one and no ``checkpoints/``, e.g. a copied ``policies/<name>/``: the
 env states start from a fresh reset). metrics.csv and TensorBoard are cut back to the resumed
@@ -28,7 +30,8 @@ iteration.
 Ctrl-C (SIGINT) or SIGTERM finishes the iteration under way, saves a checkpoint and the artifact,
 prints the ``--resume`` command and exits with status 130 / 143; a second signal aborts at once.
 A run whose updates stay non-finite (``max_nonfinite`` skipped updates in a row) stops with an
-``error:`` line and status 1.
+``error:`` line and status 1 that names the setting most likely at fault and the ``--resume RUN
+--set KEY=VALUE`` command. A run ends on a summary and the next commands.
 
 ``--dry-run`` builds env and networks, prints the parameter counts and observation layout and
 exits without compiling the training step. Bad configs, bad motion files, an unwritable ``--out``
@@ -192,6 +195,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    process_id=args.process_id)
     try:
         cfg = build_config(args)
+        if args.resume is not None and not args.dry_run:
+            at = C.resume_source(args.resume).iteration
+            if at >= cfg.iterations:  # before the env is built; nothing is written
+                print(f"nothing to do: the run is at iteration {at} of {cfg.iterations} (continue it with "
+                      f"--iterations N > {at})")
+                return 0
         t0 = time.perf_counter()
         trainer = TR.Trainer(cfg)  # loads and checks the motions, builds env + networks; no compile
         build_s = time.perf_counter() - t0

@@ -625,7 +625,9 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert out.count("warning: iteration 3: non-finite") == 3 and "(3 in a row, 3 in this run" in out
     assert [p.name for p in C.complete_checkpoints(run)] == ["ckpt_00000001", "ckpt_00000002"]
-    assert [r.split(",")[0] for r in (run / "metrics.csv").read_text().splitlines()[1:]] == ["1", "2"]
+    rows = _csv_rows(run)
+    assert [r["iteration"] for r in rows] == ["1", "2", "3"]  # the stopping skip has its row
+    assert [r[RC.GUARD_METRIC] for r in rows] == ["0", "0", "1"]
 
     # an update without the guard that leaves NaN params: stopped at once, nothing saved; CLI status 1
     def poisoned(ts, traj):
@@ -721,3 +723,181 @@ def test_published_policy_folder(tiny, tmp_path):
     assert publish_policy.main([str(run), "--out", str(pol), "--device", "CPU"]) == 0
     assert not (pol / "eval").exists() and (pol / "policy.onnx").is_file()
     assert publish_policy.main([str(tmp_path / "nothing"), "--out", str(pol)]) == 2
+
+
+def _csv_rows(run: Path) -> list[dict]:
+    import csv
+    with open(run / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_nonfinite_stop_names_the_setting_and_resume_with_set_fixes_it(tiny, tmp_path, monkeypatch, capsys):
+    """Issue 21.5: a real update with ``ppo.entropy_coef=1e30`` (only this update is compiled; the
+    session trainer rolls out) stops the run naming ppo.entropy_coef, not the learning rate, and
+    gives the ``--resume ... --set`` command; that command runs with the new value, and
+    metrics.csv has the skipped iteration's row (guard flag 1), no gap."""
+    cfg, tr = tiny
+    bad_cfg = Cfg.apply_overrides(dataclasses.replace(cfg, iterations=3, checkpoint_every=1, max_nonfinite=1),
+                                  ["ppo.entropy_coef=1e30"])
+    bad = TR.Trainer(bad_cfg)
+    real = tr.update
+    calls = []
+
+    def first_good_then_bad(ts, traj):
+        calls.append(1)
+        return (real if len(calls) == 1 else bad.update)(ts, traj)
+    monkeypatch.setattr(tr, "update", _Patched(real, first_good_then_bad))
+    run = tmp_path / "run"
+    with pytest.raises(RC.TrainingError) as e:
+        T.train(bad_cfg, run, trainer=tr, tensorboard=False)
+    msg = str(e.value)
+    assert "\n" not in msg and "likely cause: ppo.entropy_coef=1e+30" in msg, msg
+    assert f"--resume {run} --set ppo.entropy_coef=0.05" in msg and "lower ppo.learning_rate" not in msg, msg
+    rows = _csv_rows(run)
+    assert [(r["iteration"], r[RC.GUARD_METRIC]) for r in rows] == [("1", "0"), ("2", "1")]
+    assert not any(k.startswith(RC.DIAG_PREFIX) for k in rows[0])
+    assert C.resume_source(run).iteration == 2  # the skipped update left the state as it was: saved
+
+    # the advised command: --set overrides the resumed config, in the trainer and in config.json
+    monkeypatch.setattr(tr, "update", real)
+    seen = []
+    monkeypatch.setattr(TR, "Trainer", lambda c: seen.append(c) or tr)
+    assert cli.main(["--resume", str(run), "--no-tensorboard", "--set", "ppo.entropy_coef=0.05"]) == 0
+    assert seen[0].ppo.entropy_coef == 0.05 and seen[0].iterations == 3
+    assert json.loads((run / "config.json").read_text())["ppo"]["entropy_coef"] == 0.05
+    assert C.checkpoint_config(run).ppo.entropy_coef == 0.05
+    rows = _csv_rows(run)
+    assert [(r["iteration"], r[RC.GUARD_METRIC]) for r in rows] == [("1", "0"), ("2", "1"), ("3", "0")]
+
+
+def test_likely_cause_reads_the_first_minibatch():
+    """Issue 21.5: which setting the non-finite advice names, from the first minibatch's terms."""
+    cfg = Cfg.make_config("moe", "smoke")
+    base = {"loss": 1.0, "surrogate": 0.1, "value": 2.0, "entropy": 20.0, "gate_ce": 0.7, "gate_consistency": 0.01,
+            "expert_alignment": 0.3, "grad_norm_actor": 3.0, "grad_norm_critic": 40.0}
+    diag = lambda **kw: {RC.DIAG_PREFIX + k: v for k, v in {**base, **kw}.items()}  # noqa: E731
+    inf, nan = float("inf"), float("nan")
+    big_gate = Cfg.apply_overrides(cfg, ["ppo.gate_ce_coef=1e9"])
+    assert RC.likely_cause(big_gate, diag(grad_norm_actor=inf))[0] == "ppo.gate_ce_coef"
+    assert RC.likely_cause(Cfg.apply_overrides(cfg, ["ppo.value_coef=1e38"]), diag(value=1e3))[0] == "ppo.value_coef"
+    assert RC.likely_cause(cfg, diag(grad_norm_critic=inf))[0] == "ppo.value_coef"
+    assert RC.likely_cause(cfg, diag())[0] == "ppo.learning_rate"  # a finite first step: the step size
+    assert RC.likely_cause(cfg, diag(value=nan))[0] == "ppo.learning_rate"  # from the data: no setting found
+    assert RC.likely_cause(cfg, {})[0] == "ppo.learning_rate"
+    adv = RC.nonfinite_advice(big_gate, diag(grad_norm_actor=inf), "runs/x")
+    assert adv.startswith("likely cause: ppo.gate_ce_coef=1e+09") and adv.endswith("--resume runs/x --set ppo.gate_ce_coef=0.1")
+    assert RC.nonfinite_advice(cfg, diag(), "r").endswith("--set ppo.learning_rate=0.0001")  # the preset's: a tenth
+
+
+def _run_ids(run: Path) -> set:
+    """The run ids a run folder records: config.json, every checkpoint sidecar, the manifest."""
+    ids = {json.loads((run / "config.json").read_text())["run_id"]}
+    ids |= {json.loads(ck.with_suffix(".json").read_text())["run_id"] for ck in C.complete_checkpoints(run)}
+    ids.add(json.loads((run / "artifact" / "manifest.json").read_text())["run_id"])
+    return ids
+
+
+def _snapshot(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_resume_never_merges_two_runs(tiny, tmp_path, monkeypatch, capsys):
+    """Issue 21.1: ``--resume A/artifact --out B`` where B holds run B is one ``error:`` line and
+    leaves B as it was; the run's own folder, an empty folder, or one holding the same run id
+    are fine. Every run has one id, in config.json, the checkpoints and the manifest."""
+    cfg, tr = tiny
+    a, b, c = tmp_path / "A", tmp_path / "B", tmp_path / "C"
+    T.train(cfg, a, trainer=tr, tensorboard=False)
+    T.train(cfg, b, trainer=tr, tensorboard=False)
+    (ida,), (idb,) = _run_ids(a), _run_ids(b)
+    assert ida != idb and re.fullmatch(r"\d{8}T\d{6}Z-[0-9a-f]{8}", ida)
+    assert Cfg.config_from_dict(json.loads((a / "config.json").read_text())) == cfg  # the id is not a setting
+
+    monkeypatch.setattr(TR, "Trainer", lambda c_: tr)
+    before = _snapshot(b)
+    capsys.readouterr()
+    assert cli.main(["--resume", str(a / "artifact"), "--out", str(b), "--iterations", "2", "--no-tensorboard"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: --out {b} holds another run (run {idb}"), err
+    assert f"({'run ' + ida})" in err and f"--out: {a}" in err
+    assert _snapshot(b) == before
+    with pytest.raises(T.ResumeError, match="holds another run"):
+        T.train(dataclasses.replace(cfg, iterations=2), b, resume=a, trainer=tr, tensorboard=False)
+    assert _snapshot(b) == before
+
+    # an empty folder takes the run (its id), and then counts as holding the same run
+    c.mkdir()
+    assert cli.main(["--resume", str(a / "artifact"), "--out", str(c), "--iterations", "2", "--no-tensorboard"]) == 0
+    assert _run_ids(c) == {ida}
+    assert cli.main(["--resume", str(a), "--out", str(c), "--iterations", "3", "--no-tensorboard"]) == 0
+    assert _run_ids(c) == {ida} and C.resume_source(c).iteration == 3
+    # the run's own folder (the default --out) keeps its id
+    assert cli.main(["--resume", str(a), "--iterations", "2", "--no-tensorboard"]) == 0
+    assert _run_ids(a) == {ida} and C.resume_source(a).iteration == 2
+
+
+def test_orbax_event_loops_close_with_no_task_left_pending(monkeypatch):
+    """Issue 21.4: orbax runs each save / restore in a fresh event loop and, unpatched, closes
+    it when the first read fails, with the other reads still pending; each of those later dies
+    with a page of traceback ("Exception ignored in: <coroutine ...>"). Through
+    ``checkpoint._orbax()`` the loop closes only when every task is done: nothing is left to
+    die, and the first error is what is raised."""
+    import asyncio
+    import gc
+
+    C._orbax()
+    from orbax.checkpoint._src import asyncio_utils
+
+    ignored = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: ignored.append(u))
+    done = []
+
+    async def read(k):  # like orbax's _read_array_index_and_device_put: re-raises on close
+        try:
+            await asyncio.sleep(0.05 * k)
+            done.append(k)
+        except BaseException as e:
+            raise RuntimeError(f"read {k} interrupted") from e
+
+    async def fail():
+        raise OSError("damaged file")
+
+    async def restore():
+        await asyncio.gather(fail(), *(read(k) for k in range(1, 6)))
+
+    with pytest.raises(OSError, match="damaged file"):
+        asyncio_utils.run_sync(restore())
+    gc.collect()
+    assert ignored == [] and sorted(done) == [1, 2, 3, 4, 5]
+
+
+def test_main_job_ends_on_a_summary_and_a_finished_resume_has_nothing_to_do(tiny, tmp_path, monkeypatch, capsys):
+    """Issue 21 (smaller items): a run ends on a short summary (iterations, env steps, minutes,
+    reward per step, where the run is, the next commands), not on its last ``saved`` line; a
+    resume of a finished run without --iterations says so, builds nothing and writes nothing."""
+    cfg, tr = tiny
+    run = tmp_path / "run"
+    capsys.readouterr()
+    ts = T.train(cfg, run, trainer=tr, tensorboard=False)
+    lines = capsys.readouterr().out.strip().splitlines()
+    reward = float(_csv_rows(run)[-1]["rollout/reward"])
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("done: "))
+    assert lines[i].startswith(f"done: iteration 1 of 1, {TR.env_steps_of(ts):,} env steps, ") and \
+        f"reward per step {reward:+.4f}" in lines[i], lines[i]
+    assert lines[i + 1] == f"run: {run} (latest checkpoint ckpt_00000001, artifact/)"
+    assert lines[i + 2:] == ["next:", f"  python -m experiments.export {run} --out {run / 'policy.onnx'}",
+                             f"  python -m experiments.evaluate --policy {run} --out {run / 'eval'} --protocol all",
+                             f"  python -m experiments.render --policy {run} --out {run / 'rollout.mp4'}",
+                             f"  python -m experiments.train --resume {run} --iterations 2"]
+    assert lines[i - 1].startswith("saved ")
+
+    def no_trainer(c):
+        raise AssertionError("a trainer was built")
+    monkeypatch.setattr(TR, "Trainer", no_trainer)
+    before = _snapshot(run)
+    assert cli.main(["--resume", str(run), "--no-tensorboard"]) == 0
+    assert capsys.readouterr().out.strip() == "nothing to do: the run is at iteration 1 of 1 (continue it with " \
+                                              "--iterations N > 1)"
+    T.train(cfg, run, resume=run, trainer=tr, tensorboard=False)
+    assert "nothing to do: the run is at iteration 1 of 1" in capsys.readouterr().out
+    assert _snapshot(run) == before

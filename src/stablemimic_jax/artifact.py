@@ -4,7 +4,7 @@
 optimizer state, normalizer, sampler table, lr, iteration, env steps, rng) plus the config,
 ~27 MB for the paper's networks whatever the env count. Files:
 
-  ``manifest.json``  format/version, iteration, env_steps, time, the config (as ``config.json``
+  ``manifest.json``  format/version, iteration, env_steps, time, run_id, the config (as ``config.json``
                      of a run), ``leaves``: one record per array leaf ``{path, shape, dtype,
                      chunks: [{part, key, start, stop}]}`` (``path`` as in the checkpoint
                      sidecar's ``leaf_paths``, e.g. ``.params['actor']['gate']...``; ``start``/
@@ -121,8 +121,10 @@ def _dtype_name(dt) -> str:
     return np.dtype(dt).str if np.dtype(dt).kind != "V" else str(dt)
 
 
-def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = None) -> Path:
-    """Write ``<run>/artifact/`` (see the module docstring); returns its path. The previous
+def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = None,
+                  run_id: str | None = None) -> Path:
+    """Write ``<run>/artifact/`` (see the module docstring; ``run_id``: the run's id,
+    ``checkpoint.new_run_id``, recorded in the manifest); returns its path. The previous
     artifact stays in place until the new one is complete. Non-finite state: NonFiniteStateError."""
     part_limit = part_limit or PART_LIMIT
     run = Path(run_dir).resolve()
@@ -179,7 +181,7 @@ def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = 
         manifest = dict(
             format=ARTIFACT_FORMAT, version=ARTIFACT_VERSION,
             iteration=int(jax.device_get(ts.iteration)), env_steps=env_steps_of(ts), time=time.time(),
-            omitted=list(ARTIFACT_SKIP),
+            run_id=run_id, omitted=list(ARTIFACT_SKIP),
             env_reset=("env states are not stored: on load they are re-reset with trainer.init(seed=s).env_state, "
                        f"s = randint(fold_in(rng, {ARTIFACT_RESET_SALT:#x}), 0, 2**31 - 1)"),
             part_limit=part_limit, config=config_to_dict(cfg), leaves=records, parts=part_meta)

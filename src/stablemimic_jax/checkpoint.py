@@ -190,15 +190,22 @@ def check_finite(ts, what: str) -> None:
 
 
 # ====================================================================== checkpoints
-def save_checkpoint(run_dir: str | os.PathLike, ts, cfg, keep: int = 0) -> Path:
+def new_run_id() -> str:
+    """A fresh run's id (UTC start time + random hex), recorded in ``config.json``, every
+    checkpoint sidecar and the artifact manifest; a resume keeps it."""
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + secrets.token_hex(4)
+
+
+def save_checkpoint(run_dir: str | os.PathLike, ts, cfg, keep: int = 0, run_id: str | None = None) -> Path:
     """``<run>/checkpoints/ckpt_<it>`` (orbax, tmp dir + rename) then its JSON sidecar (atomic).
 
     The orbax item is ``{"leaf_<i>": array}`` over the flattened TrainingState (zero-size leaves
     left out); the sidecar holds iteration, env steps, config and the leaf paths (checked on
-    restore, so a structure change gives a clear error instead of a silent mix-up). ``keep`` > 0
+    restore, so a structure change gives a clear error instead of a silent mix-up) and ``run_id``
+    (``new_run_id``; None for none). ``keep`` > 0
     then deletes all but the newest ``keep`` complete checkpoints. A state with a non-finite
     value raises ``NonFiniteStateError`` before anything is written."""
-    import orbax.checkpoint as ocp
+    ocp = _orbax()
 
     it = int(jax.device_get(ts.iteration))
     root = Path(run_dir).resolve() / "checkpoints"
@@ -211,8 +218,8 @@ def save_checkpoint(run_dir: str | os.PathLike, ts, cfg, keep: int = 0) -> Path:
     ckptr.save(path, _nonempty(jax.tree.leaves(ts)), force=True)
     ckptr.wait_until_finished()
     ckptr.close()
-    meta = dict(iteration=it, env_steps=env_steps_of(ts), time=time.time(), config=config_to_dict(cfg),
-                leaf_paths=leaf_paths(ts))
+    meta = dict(iteration=it, env_steps=env_steps_of(ts), time=time.time(), run_id=run_id,
+                config=config_to_dict(cfg), leaf_paths=leaf_paths(ts))
     atomic_write_text(sidecar, json.dumps(meta, indent=1))
     if keep > 0:
         for old in complete_checkpoints(root)[:-keep]:
@@ -430,6 +437,60 @@ def resume_source(path: str | os.PathLike) -> ResumeSource:
         return ResumeSource("artifact", art, int(A.read_manifest(art)[1]["iteration"]))
     raise FileNotFoundError(f"{p}: no complete checkpoint found (expected checkpoints/ckpt_<iteration>/ with its "
                             f".json sidecar) and no resume artifact ({A.ARTIFACT_DIR}/{A.MANIFEST})")
+
+
+def checkpoint_run_id(ck: str | os.PathLike) -> str | None:
+    """The run id in a checkpoint's sidecar (None: written before run ids existed)."""
+    try:
+        return _sidecar(Path(ck)).get("run_id")
+    except CheckpointError:
+        return None
+
+
+def source_run_id(src: ResumeSource) -> str | None:
+    """The run id of what a resume continues from: the newest checkpoint's sidecar or the
+    artifact manifest (None: written before run ids existed)."""
+    from stablemimic_jax import artifact as A
+
+    if src.kind == "checkpoint":
+        return checkpoint_run_id(resolve_checkpoint(src.path))
+    try:
+        return A.read_manifest(src.path)[1].get("run_id")
+    except (CheckpointError, FileNotFoundError):
+        return None
+
+
+def folder_run(path: str | os.PathLike) -> tuple[list[str], set[str]]:
+    """What run a folder holds: ``(files and folders of a run found there, run ids they
+    record)``. The run files: ``checkpoints/`` with a complete checkpoint, ``artifact/``,
+    ``config.json``, ``metrics.csv``; ids from ``config.json``, the checkpoint sidecars and the
+    artifact manifest (files written before run ids existed add none)."""
+    from stablemimic_jax import artifact as A
+
+    p = Path(path)
+    found, ids = [], set()
+    ckpts = complete_checkpoints(p) if p.is_dir() else []
+    if ckpts:
+        found.append(f"checkpoints up to {ckpts[-1].name}")
+        ids.update(i for i in (checkpoint_run_id(ck) for ck in ckpts) if i)
+    art = A.find_artifact(p) if p.is_dir() else None
+    if art is not None:
+        found.append(f"a resume artifact ({art.name}/)")
+        try:
+            ids.update(i for i in [A.read_manifest(art)[1].get("run_id")] if i)
+        except (CheckpointError, FileNotFoundError):
+            pass
+    if (p / "config.json").is_file():
+        found.append("config.json")
+        try:
+            rid = json.loads((p / "config.json").read_text()).get("run_id")
+        except (OSError, ValueError, AttributeError):
+            rid = None
+        if rid:
+            ids.add(rid)
+    if (p / "metrics.csv").is_file() and (p / "metrics.csv").stat().st_size > 0:
+        found.append("metrics.csv")
+    return found, ids
 
 
 def resume_config(path: str | os.PathLike):

@@ -415,6 +415,7 @@ def config_from_dict(d: dict) -> TrainConfig:
     """Inverse of ``config_to_dict`` (lists back to tuples); unknown keys are an error. A config
     written before get-up segmentation existed (no ``segment_getups`` key) keeps whole clips."""
     d = dict(d)
+    d.pop("run_id", None)  # config.json also records the run's id (not a setting)
     d.setdefault("segment_getups", False)
     return _from_dict(TrainConfig(), d, "config")
 

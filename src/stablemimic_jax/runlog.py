@@ -38,6 +38,7 @@ class RunLogger:
         self.csv_path = run_dir / "metrics.csv"
         self._fields: list[str] | None = None
         self.dropped_rows = 0
+        self.last: dict[str, float] = {}  # the metrics of the last logged row
         if self.csv_path.exists():
             self._fields, self.dropped_rows = _truncate_csv(self.csv_path, start_iteration)
         self.tb = None
@@ -52,6 +53,7 @@ class RunLogger:
 
     def log(self, iteration: int, env_steps: int, metrics: dict[str, float]) -> None:
         row = {"iteration": iteration, "env_steps": env_steps, **metrics}
+        self.last = dict(metrics)
         if self._fields is None:
             self._fields = list(row)
             with open(self.csv_path, "w", newline="") as f:

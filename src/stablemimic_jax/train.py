@@ -32,16 +32,28 @@ from stablemimic_jax.checkpoint import (
     CheckpointError,
     StructureError,
     atomic_write_text,
+    checkpoint_run_id,
     complete_checkpoints,
     env_steps_of,
+    folder_run,
+    new_run_id,
     nonfinite_fields,
     restore_latest,
     resume_source,
     run_folder_of,
     save_checkpoint,
+    source_run_id,
 )
 from stablemimic_jax.config import TrainConfig, config_to_dict, validate_config
-from stablemimic_jax.runctl import GUARD_METRIC, Interrupted, NonfiniteGuard, StopSignals, TrainingError
+from stablemimic_jax.runctl import (
+    DIAG_PREFIX,
+    GUARD_METRIC,
+    Interrupted,
+    NonfiniteGuard,
+    StopSignals,
+    TrainingError,
+    nonfinite_advice,
+)
 from stablemimic_jax.runlog import RunLogger
 from stablemimic_jax.trainer import Trainer, TrainingState
 
@@ -59,6 +71,21 @@ def _refuse_existing_run(run_dir: Path) -> None:
         what = f"checkpoints up to {ckpts[-1].name}" if ckpts else f"a resume artifact ({art})"
         raise ResumeError(f"{run_dir} already holds a run ({what}); continue it with --resume {run_dir} "
                           "or choose another --out")
+
+
+def _refuse_other_run(run_dir: Path, resume, run_id: str | None) -> None:
+    """A resume writes only into the resumed run's own folder, an empty folder, or a folder
+    holding the same run (the same run id); never into another run's folder."""
+    own = run_folder_of(resume)
+    if run_dir.resolve() == own:
+        return
+    found, ids = folder_run(run_dir)
+    if not found or (run_id is not None and ids == {run_id}):
+        return
+    whose = (f"run {', '.join(sorted(ids))}" if ids else "a run without a run id") + f": {', '.join(found)}"
+    mine = f"run {run_id}" if run_id else "a run without a run id"
+    raise ResumeError(f"--out {run_dir} holds another run ({whose}) than the resumed {resume} ({mine}); "
+                      f"resume into the run's own folder (leave out --out: {own}) or into an empty --out")
 
 
 def _check_horizon(cfg: TrainConfig, iteration: int, where) -> None:
@@ -86,7 +113,12 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
       * ``TrainingError`` after ``cfg.max_nonfinite`` skipped (non-finite) updates in a row, or a
         non-finite state from an update that did not skip itself;
       * ``ResumeError`` (ValueError) before anything is written: ``cfg.iterations`` below the
-        run's iteration, or a fresh run into a folder that already holds one.
+        run's iteration, a fresh run into a folder that already holds one, or a resume into a
+        folder holding another run (only the run's own folder, an empty one or one holding the
+        same run id are written to).
+
+    Every run has an id (``checkpoint.new_run_id``; a resume keeps it), recorded in
+    ``config.json``, every checkpoint sidecar and the artifact manifest.
     """
     stream = stream or sys.stdout
     validate_config(cfg)
@@ -103,6 +135,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
     if resume is not None:
         src = resume_source(resume)
         _check_horizon(cfg, src.iteration, src.path)
+        run_id = source_run_id(src)
+        _refuse_other_run(run_dir, resume, run_id)
         ts = None
         if src.kind == "checkpoint":
             try:
@@ -115,19 +149,27 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
                 src = resume_source(art)
         if ts is None:
             ts = restore_artifact(src.path, trainer)
+        elif last_saved is not None:  # healing may have fallen back to an older checkpoint
+            run_id = checkpoint_run_id(last_saved) or run_id
+        run_id = run_id or new_run_id()  # a run saved before run ids existed gets one now
         it = int(jax.device_get(ts.iteration))
         _check_horizon(cfg, it, last_saved or src.path)
         how = " (env states re-reset)" if last_saved is None else ""
         print(f"resumed from {last_saved or src.path} at iteration {it}{how}", file=stream, flush=True)
+        if it >= cfg.iterations:  # nothing is written
+            print(f"nothing to do: the run is at iteration {it} of {cfg.iterations} (continue it with "
+                  f"--iterations N > {it})", file=stream, flush=True)
+            return ts
     else:
         _refuse_existing_run(run_dir)
+        run_id = new_run_id()
         ts = trainer.init()
         jax.block_until_ready(ts)
         it = 0
         print(f"init (env reset of {cfg.ppo.num_envs} envs): compile {trainer.compile_s.get('init', 0):.1f}s, "
               f"total {time.perf_counter() - t0:.1f}s", file=stream, flush=True)
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "config.json", json.dumps(config_to_dict(cfg), indent=2))
+    atomic_write_text(run_dir / "config.json", json.dumps({"run_id": run_id, **config_to_dict(cfg)}, indent=2))
 
     logger = RunLogger(run_dir, cfg.iterations, tensorboard=tensorboard, stream=stream, start_iteration=it)
     if logger.dropped_rows:
@@ -137,8 +179,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
     samples = cfg.ppo.num_envs * cfg.ppo.rollout_steps
 
     def save(state) -> Path:
-        path = save_checkpoint(run_dir, state, cfg, keep=cfg.keep_checkpoints)
-        art = save_artifact(run_dir, state, cfg)
+        path = save_checkpoint(run_dir, state, cfg, keep=cfg.keep_checkpoints, run_id=run_id)
+        art = save_artifact(run_dir, state, cfg, run_id=run_id)
         print(f"saved {path} (+ {art.name}/)", file=stream, flush=True)
         return path
 
@@ -175,21 +217,16 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
                     f"the update of iteration {it + 1} left non-finite values in {', '.join(bad)} (it was not "
                     f"skipped); nothing saved; last good checkpoint: {last_saved or 'none'}")
             new_it = int(jax.device_get(ts.iteration))
-            if guard.observe(max(new_it, it + 1), guard_m):
-                if saved_it != new_it:  # the state is finite (checked above); keep=0: older ones stay
-                    last_saved, saved_it = save_checkpoint(run_dir, ts, cfg, keep=0), new_it
-                    save_artifact(run_dir, ts, cfg)
-                path = last_saved
-                raise TrainingError(
-                    f"{guard.in_row} updates in a row were non-finite and skipped (iterations "
-                    f"{guard.first_in_row}-{max(new_it, it + 1)}; limit max_nonfinite={cfg.max_nonfinite}); "
-                    f"stopped. The last good state is saved as {path} (older checkpoints kept); look at "
-                    f"{run_dir / 'metrics.csv'}, then e.g. lower ppo.learning_rate and --resume {run_dir}")
+            row_it = max(new_it, it + 1)  # the iteration this update was (a skip may not count it)
+            stop_now = guard.observe(row_it, guard_m)
             progressed = new_it > it
-            it = new_it
-
-            if progressed and (it % cfg.log_every == 0 or it == cfg.iterations):
-                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            skipped = NonfiniteGuard.skipped(guard_m)
+            host_m = None
+            # a skipped iteration's row is always written (with its guard flag): no gap in metrics.csv
+            if (progressed and (new_it % cfg.log_every == 0 or new_it == cfg.iterations)) or \
+                    (skipped and (progressed or stop_now)):
+                host_m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                m = {k: v for k, v in host_m.items() if not k.startswith(DIAG_PREFIX)}
                 m["guard/nonfinite_total"] = float(guard.total)
                 m["time/rollout_s"] = t_roll
                 m["time/update_s"] = t_upd
@@ -197,7 +234,18 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
                 m["time/compile_s"] = sum(comp.values())
                 m["perf/env_steps_per_s"] = samples / max(t_roll + t_upd, 1e-9)
                 m["perf/env_steps_per_s_per_device"] = m["perf/env_steps_per_s"] / cfg.devices
-                logger.log(it, env_steps_of(ts), m)
+                logger.log(row_it, env_steps_of(ts), m)
+            if stop_now:
+                if saved_it != new_it:  # the state is finite (checked above); keep=0: older ones stay
+                    last_saved, saved_it = save_checkpoint(run_dir, ts, cfg, keep=0, run_id=run_id), new_it
+                    save_artifact(run_dir, ts, cfg, run_id=run_id)
+                advice = nonfinite_advice(cfg, host_m or {}, run_dir)
+                raise TrainingError(
+                    f"{guard.in_row} updates in a row were non-finite and skipped (iterations "
+                    f"{guard.first_in_row}-{row_it}; limit max_nonfinite={cfg.max_nonfinite}); "
+                    f"stopped. The last good state is saved as {last_saved} (older checkpoints kept); "
+                    f"{advice} (the skipped rows are in {run_dir / 'metrics.csv'})")
+            it = new_it
             out_of_time = max_minutes is not None and time.perf_counter() - t0 > 60.0 * max_minutes
             stopping = stop.signum is not None
             due = progressed and ((cfg.checkpoint_every and it % cfg.checkpoint_every == 0)
@@ -215,4 +263,24 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
                 break
     finally:
         logger.close()
+    print(final_summary(run_dir, it, cfg.iterations, env_steps_of(ts), time.perf_counter() - t0,
+                        logger.last.get("rollout/reward"), last_saved), file=stream, flush=True)
     return ts
+
+
+def final_summary(run_dir: Path, iteration: int, total: int, env_steps: int, seconds: float,
+                  reward: float | None, checkpoint: Path | None) -> str:
+    """The lines a finished (or time-limited) call ends on: what was done, where the run is,
+    and the next commands."""
+    r = f"{reward:+.4f}" if reward is not None and reward == reward else "-"
+    where = f"{run_dir} (latest checkpoint {checkpoint.name}, artifact/)" if checkpoint else str(run_dir)
+    more = f" (continue: python -m experiments.train --resume {run_dir})" if iteration < total else ""
+    return "\n".join([
+        f"done: iteration {iteration} of {total}{more}, {env_steps:,} env steps, {seconds / 60:.1f} min in this "
+        f"call, reward per step {r} (last logged iteration)",
+        f"run: {where}",
+        "next:",
+        f"  python -m experiments.export {run_dir} --out {run_dir / 'policy.onnx'}",
+        f"  python -m experiments.evaluate --policy {run_dir} --out {run_dir / 'eval'} --protocol all",
+        f"  python -m experiments.render --policy {run_dir} --out {run_dir / 'rollout.mp4'}",
+        f"  python -m experiments.train --resume {run_dir} --iterations {max(total, iteration) * 2}"])

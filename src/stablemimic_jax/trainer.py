@@ -55,12 +55,21 @@ from stablemimic_jax.config import TrainConfig, validate_config
 from stablemimic_jax.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
 from stablemimic_jax.rewards import REGIME_NAMES
 from stablemimic_jax.robot import RobotSpec
-from stablemimic_jax.runctl import GUARD_METRIC
+from stablemimic_jax.runctl import DIAG_PREFIX, GUARD_METRIC
 from stablemimic_jax.sampler import SamplerState, update_from_rollout
 
 # Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
 # to average" stays visible in metrics.csv (TensorBoard skips non-finite values).
 _mean_or_nan = functools.partial(masked_mean, empty=float("nan"))
+
+
+def _first_step_diagnostics(lm: dict) -> dict:
+    """The loss terms and gradient norms of the update's first minibatch (``DIAG_PREFIX`` keys):
+    what the non-finite guard's advice reads (``runctl.likely_cause``); later minibatches of a
+    bad update already carry the NaN of the first step. Not logged."""
+    keys = ("loss", "surrogate", "value", "entropy", "gate_ce", "gate_consistency", "expert_alignment",
+            "grad_norm_actor", "grad_norm_critic")
+    return {f"{DIAG_PREFIX}{k}": jnp.reshape(lm[k], (-1,))[0] for k in keys}
 
 
 # ====================================================================== state
@@ -317,6 +326,7 @@ class Trainer:
         lr = opt_state.hyperparams["learning_rate"]
         metrics = self._metrics(traj, lm, lr)
         metrics[GUARD_METRIC] = 1.0 - ok.astype(jnp.float32)
+        metrics.update(_first_step_diagnostics(lm))
         ts = ts.replace(params=params, opt_state=opt_state, normalizer=new_norm, sampler=sampler, lr=lr,
                         iteration=ts.iteration + 1,
                         env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps), rng=rng)
