@@ -243,6 +243,7 @@ def test_random_steps_stay_finite_and_do_not_recompile(env_batch):
 
 
 # ------------------------------------------------------------------ a second robot
+@pytest.mark.slow  # its own robot, env and compile
 def test_toy_23dof_robot_spec_builds_an_env_that_steps():
     """A second RobotSpec (the G1 without its 6 wrist joints, removed from the MJCF with MjSpec)
     and motions with those joint columns dropped: the env, its layout and the networks follow."""

@@ -33,6 +33,7 @@ def _kernelspec(tmp: Path) -> None:
         "display_name": "stablemimic venv (test)", "language": "python"}))
 
 
+@pytest.mark.slow  # a kernel that runs the whole notebook
 def test_explore_notebook_runs(tmp_path, monkeypatch):
     _kernelspec(tmp_path / "jupyter")
     monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "jupyter") + os.pathsep + os.environ.get("JUPYTER_PATH", ""))

@@ -645,6 +645,7 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
     assert C.nonfinite_fields(A.restore_artifact(run, tr)) == []
 
 
+@pytest.mark.slow  # the CLI in a subprocess: its own compile
 def test_sigint_finishes_the_iteration_saves_and_resumes(tiny, tmp_path, monkeypatch, capsys):
     """The CLI in a subprocess (its own compile, ~3 min on 2 cores): SIGINT after iteration 1 is
     logged -> status 130, a resumable checkpoint + artifact. The resume to the end runs the CLI
