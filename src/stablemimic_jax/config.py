@@ -146,6 +146,17 @@ class EnvConfig:
     history: int = 4
     action_clip: float = 5.0       # actions are clipped to +-action_clip before use (train, export, eval)
     physics_impl: str = "jax"      # MJX implementation of the training env: "jax" or "warp" (physics.py)
+    # MuJoCo Warp budgets (physics_impl="warp" only; docs/warp_backend.md). Contacts per env: the
+    # G1's 17 floor-candidate geoms and 9 self pairs give at most ~45 contacts lying down; the
+    # table is sized contacts_per_env x num_envs. njmax: constraint rows per env, 0 = derived
+    # (physics.warp_budget). Overflow is counted in counts/physics_overflow.
+    warp_contacts_per_env: int = 64
+    warp_njmax: int = 0
+    # False: drop the scene's explicit <pair> self-collision pairs (9 on the G1): a cheaper
+    # collision pass; the self_collision reward term then sees no contacts (bench_env knob).
+    explicit_pairs: bool = True
+    # >0: the Newton solver's iteration count instead of scene.xml's (4); a JAX-backend throughput knob.
+    solver_iterations: int = 0
     rewards: RewardConfig = field(default_factory=RewardConfig)
     reset: ResetConfig = field(default_factory=ResetConfig)
     regime: RegimeConfig = field(default_factory=RegimeConfig)
@@ -339,6 +350,12 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append(f"env.history must be >= 1 observation frames, got {cfg.env.history}")
     if cfg.env.physics_impl not in ("jax", "warp"):
         errs.append(f"env.physics_impl must be 'jax' or 'warp' (MJX), got {cfg.env.physics_impl!r}")
+    if cfg.env.warp_contacts_per_env < 1:
+        errs.append(f"env.warp_contacts_per_env must be >= 1, got {cfg.env.warp_contacts_per_env}")
+    if cfg.env.solver_iterations < 0:
+        errs.append(f"env.solver_iterations must be >= 0 (0: the scene's), got {cfg.env.solver_iterations}")
+    if cfg.env.warp_njmax < 0:
+        errs.append(f"env.warp_njmax must be >= 0 (0: derived from the contact budget), got {cfg.env.warp_njmax}")
     if cfg.devices < 1:
         errs.append(f"devices must be >= 1, got {cfg.devices}")
     elif p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % (p.minibatches * cfg.devices):

@@ -30,6 +30,7 @@ perturbation, domain randomization), `rewards` (the reward table).
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import jax
@@ -115,15 +116,28 @@ class G1Env:
     """Pure-functional G1 environment. `reset(rng, sampler)` / `step(state, action, sampler)`."""
 
     def __init__(self, command: MotionLibrary, getup: MotionLibrary, config: EnvConfig = EnvConfig(),
-                 mj_model: mujoco.MjModel | None = None, robot: RobotSpec = g1.SPEC):
-        """The MJX implementation ("jax" / "warp") is ``config.physics_impl``."""
+                 mj_model: mujoco.MjModel | None = None, robot: RobotSpec = g1.SPEC, num_envs: int | None = None):
+        """The MJX implementation ("jax" / "warp") is ``config.physics_impl``. ``num_envs``: the
+        batch the caller vmaps over; warp needs it (one contact table for all worlds)."""
         self.cfg = config
         self.robot = robot
         self.layout = O.make_layout(robot, config.history)
-        self.mj_model = mj_model or robot.mj_model()
+        P.check_impl(config.physics_impl)  # one-line ValueError before anything is built
+        if mj_model is not None and not config.explicit_pairs:
+            raise ValueError("env.explicit_pairs=False builds its own model; pass no mj_model")
+        self.mj_model = mj_model or robot.mj_model(explicit_pairs=config.explicit_pairs)
+        if config.solver_iterations:
+            self.mj_model = copy.copy(self.mj_model) if mj_model is not None else self.mj_model
+            self.mj_model.opt.iterations = config.solver_iterations
         robot.check_model(self.mj_model)
         self.impl = config.physics_impl
         self.mjx_model = P.put_model(self.mj_model, impl=self.impl)
+        self.warp_budget = None
+        if self.impl == "warp":
+            if num_envs is None:
+                raise ValueError("env.physics_impl=warp: G1Env needs num_envs (MuJoCo Warp sizes one contact "
+                                 "table for all worlds)")
+            self.warp_budget = P.warp_budget(self.mj_model, num_envs, config.warp_contacts_per_env, config.warp_njmax)
         self.cmd = command
         self.get = getup
         m = self.mj_model
@@ -154,7 +168,7 @@ class G1Env:
         self.default_pos = jnp.asarray(robot.default_joint_pos)
         self.action_scale = jnp.asarray(robot.action_scale)
         self.num_joints = robot.num_joints
-        self._data0 = P.make_data(self.mjx_model)
+        self._data0 = P.make_data(self.mjx_model, self.mj_model, self.warp_budget)
         self._noise_scale = self.layout.noise_scale(config.noise)
         self._actor_mask = self.layout.actor_mask.astype(bool)
         self._check_library(command, "command")
@@ -488,6 +502,8 @@ class G1Env:
             tracking_failed=reg["tracking_failed"], failed=reg["failed"], timeout=reg["truncation"],
             episode_length=reg["steps"], episode_return=state.ep_return + reward,
             start_library=state.start_library,
+            # MuJoCo Warp budget overflow bits of this step's substeps (0 under jax; physics.py)
+            physics_overflow=P.overflow(data),
             # the successor's critic obs before any auto-reset: a time-out bootstraps from it
             final_critic_obs=nxt.critic_obs)
         return nxt, info
@@ -499,7 +515,10 @@ class G1Env:
         fresh = self.reset(k_reset, sampler) if reset_state is None else reset_state.replace(rng=k_reset)
         nxt = nxt.replace(rng=rng, reward=reward, done=done.astype(jnp.float32),
                           truncation=truncation.astype(jnp.float32), ep_return=info["episode_return"], info=info)
-        out = jax.tree.map(lambda r, s: jnp.where(done, r, s), fresh.replace(info=info), nxt)
+        fresh = fresh.replace(info=info)
+        # The physics state merges through `physics.where` (warp's shared contact table).
+        out = jax.tree.map(lambda r, s: jnp.where(done, r, s), fresh.replace(data=None), nxt.replace(data=None))
+        out = out.replace(data=P.where(done, fresh.data, nxt.data))
         return out.replace(reward=reward, done=done.astype(jnp.float32),
                            truncation=truncation.astype(jnp.float32))
 
@@ -514,5 +533,5 @@ class G1Env:
                     termination={n: b for n in TERMINATION_CAUSES}, sampler_library=i, sampler_bin=i,
                     **terms, gate_target=jnp.array([1.0, 0.0]), regime=i,
                     is_transition=b, recovered=b, recovery_failed=b, tracking_failed=b, failed=b, timeout=b,
-                    episode_length=i, episode_return=f, start_library=i,
+                    episode_length=i, episode_return=f, start_library=i, physics_overflow=i,
                     final_critic_obs=jnp.zeros(self.layout.critic_size))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -70,8 +71,22 @@ def randomized_model(m: mjx.Model, rand: Randomization, torso_body: int, enabled
     ipos = m.body_ipos.at[torso_body].add(rand.torso_com)
     mass = m.body_mass * rand.mass_scale
     inertia = m.body_inertia * rand.mass_scale[:, None]
+    # Subtree masses follow the scaled masses: MuJoCo Warp's (and C MuJoCo's) mj_comPos divides by
+    # body_subtreemass, MJX jax sums body_mass itself; stale values moved warp's subtree_com by up
+    # to 0.17 m. (body_invweight0 / dof_invweight0 / actuator_acc0 stay nominal on every backend,
+    # as mj_setConst is not rerun per env.)
+    subtree = jnp.asarray(_subtree_matrix(np.asarray(m.body_parentid)), mass.dtype)
     return m.replace(geom_friction=fr, actuator_gainprm=gain, actuator_biasprm=bias,
-                     body_ipos=ipos, body_mass=mass, body_inertia=inertia)
+                     body_ipos=ipos, body_mass=mass, body_inertia=inertia, body_subtreemass=subtree @ mass)
+
+
+def _subtree_matrix(parent: np.ndarray) -> np.ndarray:
+    """(nbody, nbody) 0/1: row b marks the bodies of b's subtree (b included)."""
+    n = len(parent)
+    s = np.eye(n)
+    for c in range(n - 1, 0, -1):  # MuJoCo orders parents before children
+        s[parent[c]] += s[c]
+    return s
 
 
 def perturbed_qpos_qvel(rng, ref, rr: ResetConfig, root_key: int, joint_lo, joint_hi):

@@ -101,9 +101,18 @@ class RobotSpec:
     def control_hz(self) -> float:
         return 1.0 / self.control_dt
 
-    def mj_model(self) -> mujoco.MjModel:
-        """The scene model (robot + floor)."""
-        return self.model_fn() if self.model_fn is not None else mujoco.MjModel.from_xml_path(str(self.scene_xml()))
+    def mj_model(self, explicit_pairs: bool = True) -> mujoco.MjModel:
+        """The scene model (robot + floor). ``explicit_pairs=False``: without the MJCF's
+        ``<contact><pair>`` entries (the G1's 9 self-collision pairs), a cheaper collision pass."""
+        if explicit_pairs:
+            return self.model_fn() if self.model_fn is not None else mujoco.MjModel.from_xml_path(str(self.scene_xml()))
+        if self.model_fn is not None:
+            raise ValueError(f"{self.name}: explicit_pairs=False rebuilds the scene from scene_xml, "
+                             "but this robot's model comes from model_fn")
+        spec = mujoco.MjSpec.from_file(str(self.scene_xml()))
+        for pair in list(spec.pairs):
+            spec.delete(pair)
+        return spec.compile()
 
     def check_model(self, m: mujoco.MjModel) -> None:
         """ValueError unless ``m`` is this robot: joint order, bodies, timestep, geom count."""

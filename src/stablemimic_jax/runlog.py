@@ -132,6 +132,9 @@ def progress_line(iteration: int, total: int, m: dict[str, float]) -> str:
             *(g(f"gate/motion_weight_{n}") for n in REGIME_NAMES)))
     parts.append(f"kl {g('ppo/approx_kl'):.4f} (last {g('ppo/approx_kl_last'):.4f}) "
                  f"lr {g('ppo/lr_mean'):.1e} (max {g('ppo/lr_max'):.1e}) std {g('ppo/std'):.2f}")
+    if m.get("counts/physics_overflow", 0) > 0:  # MuJoCo Warp budget hit: state was dropped
+        parts.append(f"PHYSICS OVERFLOW in {g('counts/physics_overflow'):.0f} env steps "
+                     "(raise env.warp_contacts_per_env / env.warp_njmax)")
     if NonfiniteGuard.skipped(m):
         parts.append("UPDATE SKIPPED (non-finite)")
     return " | ".join(parts)

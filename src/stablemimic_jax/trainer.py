@@ -107,7 +107,8 @@ class Transition(NamedTuple):
 
 
 _INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
-              "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin")
+              "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin",
+              "physics_overflow")
 
 
 # ====================================================================== optimizer
@@ -193,7 +194,7 @@ class Trainer:
             self.mesh = None
         if command is None or getup is None:
             command, getup = load_libraries(cfg, robot)
-        self.env = G1Env(command, getup, cfg.env, robot=robot)
+        self.env = G1Env(command, getup, cfg.env, robot=robot, num_envs=cfg.ppo.num_envs)
         p = cfg.ppo
         self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=self.env.layout)
         self.optimizer = make_optimizer(p.max_grad_norm, p.learning_rate, p.grad_clip)
@@ -385,6 +386,8 @@ class Trainer:
             "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
             "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
             "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
+            # env steps whose substeps overflowed a MuJoCo Warp budget (always 0 under jax)
+            "counts/physics_overflow": jnp.sum((info["physics_overflow"] != 0).astype(jnp.float32)),
         }  # recovery successes and time-outs: term/recovery_success, term/time_out below
         # Episode length by the regime the episode started in (tracking / recovery reset).
         for lib, name in ((0, "tracking"), (1, "recovery")):
