@@ -146,6 +146,8 @@ def main(argv=None) -> int:
                    help="also time this many moe training iterations per row (after a compile iteration)")
     p.add_argument("--fresh-reset", action="store_true",
                    help="also time the env with a fresh reset computed inside every step")
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="config overrides for every row, e.g. env.warp_graph_mode=jax env.warp_contacts_per_env=96")
     p.add_argument("--out", default=None, help="also write the table (Markdown) here")
     p.add_argument("--motions", nargs="+", default=list(DEFAULT_MOTIONS), help="command clips")
     p.add_argument("--getup-motions", nargs="+", default=list(DEFAULT_GETUP_MOTIONS), help="get-up clips")
@@ -156,7 +158,12 @@ def main(argv=None) -> int:
     if bad:
         print(f"error: {'; '.join(bad)}", file=sys.stderr)
         return 2
-    base = make_config("moe", motions=tuple(args.motions), getup_motions=tuple(args.getup_motions))
+    try:
+        base = make_config("moe", overrides=args.overrides, motions=tuple(args.motions),
+                           getup_motions=tuple(args.getup_motions))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     impls = args.impl or [base.env.physics_impl]
     for impl in impls:  # every backend checked before anything is compiled
         reason = P.impl_unavailable(impl)

@@ -72,6 +72,17 @@ def test_env_and_bench_refuse_unavailable_warp_before_building(libraries, monkey
         assert len(err) == 1 and err[0].startswith("error: env.physics_impl=warp needs warp-lang"), err
 
 
+def test_train_cli_refuses_unavailable_warp_in_one_line(monkeypatch, capsys):
+    from mujoco.mjx import warp as mjxw
+
+    from experiments import train
+
+    monkeypatch.setattr(mjxw, "WARP_INSTALLED", False)
+    assert train.main(["moe", "--preset", "smoke", "--set", "env.physics_impl=warp", "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: env.physics_impl=warp needs warp-lang"), err
+
+
 def test_config_rejects_bad_budgets():
     for over, what in (("env.warp_contacts_per_env=0", "env.warp_contacts_per_env"),
                        ("env.warp_njmax=-1", "env.warp_njmax"),
@@ -105,8 +116,8 @@ def test_explicit_pairs_knob_and_solver_iterations(libraries):
 
 def test_jax_backend_reports_no_overflow(env_batch):
     """The jax env carries the overflow field as zeros (the trainer logs it for both backends)."""
-    s = env_batch.step(env_batch.state0, np.zeros((4, env_batch.env.layout.num_actions), np.float32),
-                       env_batch.sampler)
+    # the argument types test_env.py steps with (one shared compile of env_batch.step)
+    s = env_batch.step(env_batch.state0, jax.random.normal(jax.random.PRNGKey(3), (4, 29)), env_batch.sampler)
     assert s.info["physics_overflow"].shape == (4,) and not np.any(np.asarray(s.info["physics_overflow"]))
 
 

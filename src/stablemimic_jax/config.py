@@ -141,6 +141,9 @@ class RandomizationConfig:
     push_ang_vel_yaw: float = 0.78
 
 
+WARP_GRAPH_MODES = ("default", "none", "jax", "warp", "warp_staged", "warp_staged_ex")
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     history: int = 4
@@ -152,6 +155,10 @@ class EnvConfig:
     # (physics.warp_budget). Overflow is counted in counts/physics_overflow.
     warp_contacts_per_env: int = 64
     warp_njmax: int = 0
+    # CUDA graph capture of the MuJoCo Warp calls (warp.JaxCallableGraphMode): "default" = MJX's
+    # (WARP on a CUDA device), or none / jax / warp / warp_staged / warp_staged_ex, the way out
+    # if capture inside lax.scan fails on a GPU.
+    warp_graph_mode: str = "default"
     # False: drop the scene's explicit <pair> self-collision pairs (9 on the G1): a cheaper
     # collision pass; the self_collision reward term then sees no contacts (bench_env knob).
     explicit_pairs: bool = True
@@ -354,6 +361,11 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append(f"env.warp_contacts_per_env must be >= 1, got {cfg.env.warp_contacts_per_env}")
     if cfg.env.solver_iterations < 0:
         errs.append(f"env.solver_iterations must be >= 0 (0: the scene's), got {cfg.env.solver_iterations}")
+    if cfg.env.warp_graph_mode not in WARP_GRAPH_MODES:
+        errs.append(f"env.warp_graph_mode must be one of {', '.join(WARP_GRAPH_MODES)}, got {cfg.env.warp_graph_mode!r}")
+    if cfg.env.physics_impl == "warp" and cfg.devices > 1:
+        errs.append(f"env.physics_impl=warp runs on one device (devices={cfg.devices}): MuJoCo Warp's contact "
+                    "table is shared by all worlds and is not sharded yet")
     if cfg.env.warp_njmax < 0:
         errs.append(f"env.warp_njmax must be >= 0 (0: derived from the contact budget), got {cfg.env.warp_njmax}")
     if cfg.devices < 1:

@@ -131,7 +131,7 @@ class G1Env:
             self.mj_model.opt.iterations = config.solver_iterations
         robot.check_model(self.mj_model)
         self.impl = config.physics_impl
-        self.mjx_model = P.put_model(self.mj_model, impl=self.impl)
+        self.mjx_model = P.put_model(self.mj_model, impl=self.impl, graph_mode=config.warp_graph_mode)
         self.warp_budget = None
         if self.impl == "warp":
             if num_envs is None:

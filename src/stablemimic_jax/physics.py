@@ -115,9 +115,15 @@ def warp_budget(mj_model: mujoco.MjModel, num_envs: int, contacts_per_env: int, 
 
 
 # ====================================================================== MJX
-def put_model(mj_model: mujoco.MjModel, impl: str = "jax") -> mjx.Model:
+def put_model(mj_model: mujoco.MjModel, impl: str = "jax", graph_mode: str = "default") -> mjx.Model:
+    """``graph_mode`` (warp only): "default" (MJX's choice) or a ``warp.JaxCallableGraphMode`` name."""
     check_impl(impl)
-    model = mjx.put_model(mj_model, impl=impl)
+    if impl != "warp" or graph_mode == "default":
+        model = mjx.put_model(mj_model, impl=impl)
+    else:
+        from mujoco.mjx import warp as mjxw
+
+        model = mjx.put_model(mj_model, impl=impl, graph_mode=getattr(mjxw.types.GraphMode, graph_mode.upper()))
     if impl == "warp":
         # Print only budget overflows: the iteration-limit warning would fire on most steps.
         model = model.tree_replace({"opt._impl.warn_overflow": BUDGET_OVERFLOW_MASK})
