@@ -102,8 +102,9 @@ def bench(env, num_envs: int, steps: int, fresh_reset: bool) -> dict:
                 compile_env_s=t_pool_compile - t_pool)
 
 
-def bench_training(cfg, iterations: int) -> dict:
-    """``iterations`` PPO iterations after the first (compile) one: env-steps/s and update share."""
+def bench_training(cfg, iterations: int, profile_dir: str | None = None) -> dict:
+    """``iterations`` PPO iterations after the first (compile) one: env-steps/s and update share.
+    ``profile_dir``: one more iteration under `jax.profiler.trace` (TensorBoard / Perfetto)."""
     from stablemimic_jax.trainer import Trainer
 
     trainer = Trainer(cfg)
@@ -119,6 +120,11 @@ def bench_training(cfg, iterations: int) -> dict:
         tc = time.perf_counter()
         if i > 0:
             roll, upd = roll + tb - ta, upd + tc - tb
+    if profile_dir:
+        with jax.profiler.trace(profile_dir):
+            ts, traj = trainer.rollout(ts)
+            jax.block_until_ready(traj)
+            jax.block_until_ready(trainer.update(ts, traj))
     samples = cfg.ppo.num_envs * cfg.ppo.rollout_steps * iterations
     comp = trainer.compile_s
     return dict(train_sps=samples / (roll + upd), update_share=upd / (roll + upd),
@@ -144,6 +150,8 @@ def main(argv=None) -> int:
                    help="on / off: with / without the scene's self-collision <pair>s")
     p.add_argument("--train-iterations", type=int, default=0,
                    help="also time this many moe training iterations per row (after a compile iteration)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="with --train-iterations: trace one more iteration per row into DIR/<backend>_<envs>")
     p.add_argument("--fresh-reset", action="store_true",
                    help="also time the env with a fresh reset computed inside every step")
     p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
@@ -201,7 +209,9 @@ def main(argv=None) -> int:
                         cells += [f"{r['env_sps']:,.0f}"]
                     if args.train_iterations:
                         cfg = dataclasses.replace(base, env=env_cfg, ppo=dataclasses.replace(base.ppo, num_envs=n))
-                        t = bench_training(cfg, args.train_iterations)
+                        prof = (f"{args.profile}/{impl}_it{iters}_pairs{'on' if pairs else 'off'}_{n}"
+                                if args.profile else None)
+                        t = bench_training(cfg, args.train_iterations, prof)
                         cells += [f"{t['train_sps']:,.0f}", f"{t['update_share']:.2f}", f"{t['compile_train_s']:.1f}"]
                     rows.append("| " + " | ".join(cells) + " |")
                     print(rows[-1], flush=True)

@@ -14,6 +14,7 @@ the scale to read the first rows against. Prints one Markdown table; `--out` wri
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 
 import jax
@@ -75,9 +76,17 @@ def checkpoints(steps: int) -> list[int]:
     return sorted(set(marks + [steps]))
 
 
-def parity(impls, steps: int = 1000, seed: int = 0, mj_model: mujoco.MjModel | None = None) -> list[dict]:
-    """One dict per (impl, checkpoint step): max |dqpos|, max |dqvel|, |dz root| vs C MuJoCo."""
+def parity(impls, steps: int = 1000, seed: int = 0, mj_model: mujoco.MjModel | None = None,
+           solver_iterations: int = 0) -> list[dict]:
+    """One dict per (impl, checkpoint step): max |dqpos|, max |dqvel|, |dz root| vs C MuJoCo.
+    ``solver_iterations`` > 0 replaces the scene's 4 Newton iterations (and ls_iterations 8 ->
+    the same count): converged, the comparison shows the implementations rather than where
+    each one's unconverged solve (and warm start) stops."""
     m = mj_model or g1.SPEC.mj_model()
+    if solver_iterations:
+        m = copy.copy(m)
+        m.opt.iterations = solver_iterations
+        m.opt.ls_iterations = max(m.opt.ls_iterations, solver_iterations)
     n_sub = g1.SPEC.n_substeps
     qpos0, ctrl = targets(m, steps, seed)
     qc, vc = run_c(m, qpos0, ctrl, n_sub)
@@ -97,8 +106,14 @@ def main(argv=None) -> int:
     p.add_argument("--impl", nargs="+", default=["jax"], choices=list(P.IMPLS))
     p.add_argument("--steps", type=int, default=1000, help="policy steps (x4 substeps)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--solver-iterations", type=int, default=0,
+                   help="Newton iterations for every backend (0: the scene's 4, which do not converge on most "
+                        "steps; MuJoCo Warp then differs from C by its warm start)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    if args.solver_iterations < 0:
+        print(f"error: --solver-iterations must be >= 0, got {args.solver_iterations}", file=sys.stderr)
+        return 2
     if args.steps < 1:
         print(f"error: --steps must be >= 1, got {args.steps}", file=sys.stderr)
         return 2
@@ -112,7 +127,8 @@ def main(argv=None) -> int:
             f"G1 stand keyframe, smooth random PD targets, seed {args.seed}; MJX float32 vs C MuJoCo float64")
     lines = ["| backend | policy step | max abs qpos diff | max abs qvel diff | root height diff | finite | "
              "warp overflow steps |", "|---|---|---|---|---|---|---|"]
-    for r in parity(args.impl, args.steps, args.seed):
+    head += f"; solver iterations {args.solver_iterations or 'scene (4)'}"
+    for r in parity(args.impl, args.steps, args.seed, solver_iterations=args.solver_iterations):
         lines.append(f"| {r['impl']} | {r['step']} | {r['qpos']:.2e} | {r['qvel']:.2e} | {r['root_z']:.2e} | "
                      f"{r['finite']} | {r['overflow_steps'] if r['impl'] == 'warp' else '-'} |")
     table = head + "\n\n" + "\n".join(lines) + "\n"
