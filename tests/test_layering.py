@@ -233,3 +233,40 @@ def test_the_readme_tree_lists_every_module():
     for layer, line in lines.items():
         if layer != "core":
             assert (PKG_DIR / layer).is_dir(), f"README lists {layer}/, not in the tree"
+
+
+def test_no_warp_notice_unless_warp_is_asked_for():
+    """mujoco.mjx prints two "Failed to import warp" lines at import on a machine without Warp;
+    the package keeps them quiet and shows them only for ``physics_impl="warp"``."""
+    import importlib.util
+
+    import pytest
+
+    if importlib.util.find_spec("warp") is not None:
+        pytest.skip("NVIDIA Warp is installed here: there is no notice to hide")
+    code = ("import stablemimic_jax.deploy.export, stablemimic_jax.runs.train, stablemimic_jax.evaluation.runner\n"
+            "import stablemimic_jax.viz.render\n"
+            "from stablemimic_jax.robots import get_robot\n"
+            "from stablemimic_jax.sim import physics\n"
+            "print('IMPORTED', flush=True)\n"
+            "try:\n"
+            "    physics.put_model(get_robot().mj_model(), impl='warp')\n"
+            "except ValueError as e:\n"
+            "    print('WARP-ERROR', e)\n")
+    r = _run(code)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Failed to import" not in r.stdout.split("IMPORTED")[0] + r.stderr, r.stdout + r.stderr
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("WARP-ERROR")]
+    assert line and "physics_impl=warp needs warp-lang" in line[0] and "Failed to import warp" in line[0], r.stdout
+
+
+def test_pytest_settings_print_the_slowest_and_hide_orbax_unraisables():
+    """Issue 21.4 / the suite's time: `pytest -q` (the README's command, CI's) lists the 15
+    slowest tests, knows the `slow` marker, and filters the unraisable-exception warnings of
+    garbage-collected orbax read coroutines, so it ends on its summary."""
+    import tomllib
+
+    ini = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert "--durations=15" in ini["addopts"].split()
+    assert any(m.startswith("slow:") for m in ini["markers"])
+    assert any("PytestUnraisableExceptionWarning" in f and "coroutine" in f for f in ini["filterwarnings"])

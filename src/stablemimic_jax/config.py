@@ -23,6 +23,8 @@ ACTORS = ("moe", "mlp")
 # branches on the value both check through `check_choice`).
 CHOICES = {
     "env.physics_impl": ("jax", "warp"),
+    # CUDA graph capture of the MuJoCo Warp calls ("default": MJX's; else a warp.JaxCallableGraphMode name)
+    "env.warp_graph_mode": ("default", "none", "jax", "warp", "warp_staged", "warp_staged_ex"),
     "env.rewards.weight_units": ("per_second", "per_step"),
     "ppo.schedule": ("adaptive", "fixed"),
     "ppo.entropy_reduction": ("mean", "sum"),
@@ -172,6 +174,21 @@ class EnvConfig:
     action_clip: float = 5.0       # actions are clipped to +-action_clip before use (train, export, eval)
     physics_impl: str = "jax"      # MJX implementation of the training env: "jax" or "warp" (physics.py)
     robot: str = "g1_29dof"        # the robot's RobotSpec name (robots.get_robot); older configs: the G1
+    # MuJoCo Warp budgets (physics_impl="warp" only; docs/warp_backend.md). Contacts per env: the
+    # G1's 17 floor-candidate geoms and 9 self pairs give at most ~45 contacts lying down; the
+    # table is sized contacts_per_env x num_envs. njmax: constraint rows per env, 0 = derived
+    # (sim.physics.warp_budget). Overflow is counted in counts/physics_overflow.
+    warp_contacts_per_env: int = 64
+    warp_njmax: int = 0
+    # CUDA graph capture of the MuJoCo Warp calls (warp.JaxCallableGraphMode): "default" = MJX's
+    # (WARP on a CUDA device), or none / jax / warp / warp_staged / warp_staged_ex, the way out
+    # if capture inside lax.scan fails on a GPU.
+    warp_graph_mode: str = "default"
+    # False: drop the scene's explicit <pair> self-collision pairs (9 on the G1): a cheaper
+    # collision pass; the self_collision reward term then sees no contacts (bench_env knob).
+    explicit_pairs: bool = True
+    # >0: the Newton solver's iteration count instead of scene.xml's (4); a JAX-backend throughput knob.
+    solver_iterations: int = 0
     rewards: RewardConfig = field(default_factory=RewardConfig)
     reset: ResetConfig = field(default_factory=ResetConfig)
     regime: RegimeConfig = field(default_factory=RegimeConfig)
@@ -363,6 +380,15 @@ def validate_config(cfg: TrainConfig) -> None:
             errs.append(f"ppo.{name} must be >= 1, got {getattr(p, name)}")
     if cfg.env.history < 1:
         errs.append(f"env.history must be >= 1 observation frames, got {cfg.env.history}")
+    if cfg.env.warp_contacts_per_env < 1:
+        errs.append(f"env.warp_contacts_per_env must be >= 1, got {cfg.env.warp_contacts_per_env}")
+    if cfg.env.solver_iterations < 0:
+        errs.append(f"env.solver_iterations must be >= 0 (0: the scene's), got {cfg.env.solver_iterations}")
+    if cfg.env.physics_impl == "warp" and cfg.devices > 1:
+        errs.append(f"env.physics_impl=warp runs on one device (devices={cfg.devices}): MuJoCo Warp's contact "
+                    "table is shared by all worlds and is not sharded yet")
+    if cfg.env.warp_njmax < 0:
+        errs.append(f"env.warp_njmax must be >= 0 (0: derived from the contact budget), got {cfg.env.warp_njmax}")
     if cfg.devices < 1:
         errs.append(f"devices must be >= 1, got {cfg.devices}")
     elif p.num_envs >= 1 and p.minibatches >= 1 and p.num_envs % (p.minibatches * cfg.devices):
@@ -385,7 +411,8 @@ def validate_config(cfg: TrainConfig) -> None:
                  "transition_coef", "normalizer_std_eps"):
         if getattr(p, name) < 0.0:
             errs.append(f"ppo.{name} must be >= 0, got {getattr(p, name)}")
-    values = {"env.physics_impl": cfg.env.physics_impl, "env.rewards.weight_units": cfg.env.rewards.weight_units,
+    values = {"env.physics_impl": cfg.env.physics_impl, "env.warp_graph_mode": cfg.env.warp_graph_mode,
+              "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
                                                       "transition_coef_on")}}
     errs += [m for m in (choice_error(k, values[k]) for k in CHOICES) if m]
@@ -437,6 +464,7 @@ def config_from_dict(d: dict) -> TrainConfig:
     """Inverse of ``config_to_dict`` (lists back to tuples); unknown keys are an error. A config
     written before get-up segmentation existed (no ``segment_getups`` key) keeps whole clips."""
     d = dict(d)
+    d.pop("run_id", None)  # config.json also records the run's id (not a setting)
     d.setdefault("segment_getups", False)
     return _from_dict(TrainConfig(), d, "config")
 

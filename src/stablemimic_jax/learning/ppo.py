@@ -49,7 +49,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stablemimic_jax.robots import get_robot
 from stablemimic_jax.learning import networks as N
-from stablemimic_jax.learning.state import GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
+from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
 from stablemimic_jax.config import TrainConfig, check_choice, validate_config
 from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
 from stablemimic_jax.envs.regimes import REGIME_NAMES
@@ -59,6 +59,15 @@ from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 # Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
 # to average" stays visible in metrics.csv (TensorBoard skips non-finite values).
 _mean_or_nan = functools.partial(masked_mean, empty=float("nan"))
+
+
+def _first_step_diagnostics(lm: dict) -> dict:
+    """The loss terms and gradient norms of the update's first minibatch (``DIAG_PREFIX`` keys):
+    what the non-finite guard's advice reads (``runs.runctl.likely_cause``); later minibatches of a
+    bad update already carry the NaN of the first step. Not logged."""
+    keys = ("loss", "surrogate", "value", "entropy", "gate_ce", "gate_consistency", "expert_alignment",
+            "grad_norm_actor", "grad_norm_critic")
+    return {f"{DIAG_PREFIX}{k}": jnp.reshape(lm[k], (-1,))[0] for k in keys}
 
 
 # ====================================================================== state
@@ -105,7 +114,8 @@ class Transition(NamedTuple):
 
 
 _INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
-              "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin")
+              "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin",
+              "physics_overflow")
 
 
 # ====================================================================== optimizer
@@ -195,7 +205,7 @@ class Trainer:
             self.mesh = None
         if command is None or getup is None:
             command, getup = load_libraries(cfg, robot)
-        self.env = G1Env(command, getup, cfg.env, robot=robot)
+        self.env = G1Env(command, getup, cfg.env, robot=robot, num_envs=cfg.ppo.num_envs)
         p = cfg.ppo
         self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=self.env.layout)
         self.optimizer = make_optimizer(p.max_grad_norm, p.learning_rate, p.grad_clip)
@@ -319,6 +329,7 @@ class Trainer:
         lr = opt_state.hyperparams["learning_rate"]
         metrics = self._metrics(traj, lm, lr)
         metrics[GUARD_METRIC] = 1.0 - ok.astype(jnp.float32)
+        metrics.update(_first_step_diagnostics(lm))
         ts = ts.replace(params=params, opt_state=opt_state, normalizer=new_norm, sampler=sampler, lr=lr,
                         iteration=ts.iteration + 1,
                         env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps), rng=rng)
@@ -387,6 +398,8 @@ class Trainer:
             "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
             "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
             "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
+            # env steps whose substeps overflowed a MuJoCo Warp budget (always 0 under jax)
+            "counts/physics_overflow": jnp.sum((info["physics_overflow"] != 0).astype(jnp.float32)),
         }  # recovery successes and time-outs: term/recovery_success, term/time_out below
         # Episode length by the regime the episode started in (tracking / recovery reset).
         for lib, name in ((0, "tracking"), (1, "recovery")):

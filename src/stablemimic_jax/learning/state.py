@@ -8,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 GUARD_METRIC = "guard/nonfinite_update"  # 1.0 when an update skipped itself (non-finite); read by runs.runctl
+# The first minibatch's loss terms and gradient norms (learning/ppo.py; read by runs.runctl.likely_cause)
+DIAG_PREFIX = "diag/first_step/"
 STEP_BASE = 1 << 30  # env_steps is stored as two int32 words (hi, lo): hi * STEP_BASE + lo
 
 

@@ -38,6 +38,7 @@ class RunLogger:
         self.csv_path = run_dir / "metrics.csv"
         self._fields: list[str] | None = None
         self.dropped_rows = 0
+        self.last: dict[str, float] = {}  # the metrics of the last logged row
         if self.csv_path.exists():
             self._fields, self.dropped_rows = _truncate_csv(self.csv_path, start_iteration)
         self.tb = None
@@ -52,6 +53,7 @@ class RunLogger:
 
     def log(self, iteration: int, env_steps: int, metrics: dict[str, float]) -> None:
         row = {"iteration": iteration, "env_steps": env_steps, **metrics}
+        self.last = dict(metrics)
         if self._fields is None:
             self._fields = list(row)
             with open(self.csv_path, "w", newline="") as f:
@@ -132,6 +134,9 @@ def progress_line(iteration: int, total: int, m: dict[str, float]) -> str:
             *(g(f"gate/motion_weight_{n}") for n in REGIME_NAMES)))
     parts.append(f"kl {g('ppo/approx_kl'):.4f} (last {g('ppo/approx_kl_last'):.4f}) "
                  f"lr {g('ppo/lr_mean'):.1e} (max {g('ppo/lr_max'):.1e}) std {g('ppo/std'):.2f}")
+    if m.get("counts/physics_overflow", 0) > 0:  # MuJoCo Warp budget hit: state was dropped
+        parts.append(f"PHYSICS OVERFLOW in {g('counts/physics_overflow'):.0f} env steps "
+                     "(raise env.warp_contacts_per_env / env.warp_njmax)")
     if NonfiniteGuard.skipped(m):
         parts.append("UPDATE SKIPPED (non-finite)")
     return " | ".join(parts)

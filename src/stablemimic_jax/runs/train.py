@@ -25,7 +25,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 
@@ -34,16 +34,28 @@ from stablemimic_jax.runs.checkpoint import (
     CheckpointError,
     StructureError,
     atomic_write_text,
+    checkpoint_run_id,
     complete_checkpoints,
     env_steps_of,
+    folder_run,
+    new_run_id,
     nonfinite_fields,
     restore_latest,
     resume_source,
     run_folder_of,
     save_checkpoint,
+    source_run_id,
 )
 from stablemimic_jax.config import TrainConfig, config_to_dict, validate_config
-from stablemimic_jax.runs.runctl import GUARD_METRIC, Interrupted, NonfiniteGuard, StopSignals, TrainingError
+from stablemimic_jax.runs.runctl import (
+    DIAG_PREFIX,
+    GUARD_METRIC,
+    Interrupted,
+    NonfiniteGuard,
+    StopSignals,
+    TrainingError,
+    nonfinite_advice,
+)
 from stablemimic_jax.runs.runlog import RunLogger
 from stablemimic_jax.learning.ppo import Trainer, TrainingState
 
@@ -61,6 +73,21 @@ def _refuse_existing_run(run_dir: Path) -> None:
         what = f"checkpoints up to {ckpts[-1].name}" if ckpts else f"a resume artifact ({art})"
         raise ResumeError(f"{run_dir} already holds a run ({what}); continue it with --resume {run_dir} "
                           "or choose another --out")
+
+
+def _refuse_other_run(run_dir: Path, resume, run_id: str | None) -> None:
+    """A resume writes only into the resumed run's own folder, an empty folder, or a folder
+    holding the same run (the same run id); never into another run's folder."""
+    own = run_folder_of(resume)
+    if run_dir.resolve() == own:
+        return
+    found, ids = folder_run(run_dir)
+    if not found or (run_id is not None and ids == {run_id}):
+        return
+    whose = (f"run {', '.join(sorted(ids))}" if ids else "a run without a run id") + f": {', '.join(found)}"
+    mine = f"run {run_id}" if run_id else "a run without a run id"
+    raise ResumeError(f"--out {run_dir} holds another run ({whose}) than the resumed {resume} ({mine}); "
+                      f"resume into the run's own folder (leave out --out: {own}) or into an empty --out")
 
 
 def _check_horizon(cfg: TrainConfig, iteration: int, where) -> None:
@@ -90,7 +117,14 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
       * ``TrainingError`` after ``cfg.max_nonfinite`` skipped (non-finite) updates in a row, or a
         non-finite state from an update that did not skip itself;
       * ``ResumeError`` (ValueError) before anything is written: ``cfg.iterations`` below the
-        run's iteration, or a fresh run into a folder that already holds one.
+        run's iteration, a fresh run into a folder that already holds one, or a resume into a
+        folder holding another run (only the run's own folder, an empty one or one holding the
+        same run id are written to).
+
+    Every run has an id (``checkpoint.new_run_id``; a resume keeps it), recorded in
+    ``config.json``, every checkpoint sidecar and the artifact manifest. A call ends on
+    ``final_summary`` (what was done, the next commands); resuming a finished run writes nothing
+    and says "nothing to do".
     """
     stream = stream or sys.stdout
     validate_config(cfg)
@@ -114,14 +148,27 @@ class _Run:
     saved_it: int | None = None       # the iteration of last_saved
     ran: int = 0                      # iterations run by this call
     artifact_t: float = 0.0           # the artifact clock: last artifact written (or the loop's start)
+    run_id: str | None = None         # the run's id (checkpoint.new_run_id; a resume keeps it)
+
+
+class _Step(NamedTuple):
+    """What the guard phase makes of one iteration."""
+
+    new_it: int        # the state's iteration after the update
+    row_it: int        # the iteration this update was (a skipped one may not advance the state)
+    progressed: bool   # the iteration counter moved
+    skipped: bool      # the update skipped itself (non-finite)
+    stop_now: bool     # max_nonfinite skips in a row: the run stops after logging this row
 
 
 def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboard: bool, stream,
            max_minutes: float | None, stop: StopSignals, artifact_minutes: float | None = None) -> TrainingState:
     """The loop as named phases: start (resume or init), then per iteration: iterate (timed
-    rollout + update), guard (non-finite), log, save or stop."""
+    rollout + update), guard (non-finite), log, stop on non-finite, save or stop; then the summary."""
     run = _Run(cfg, run_dir, trainer, stream, time.perf_counter())
-    ts = _start(run, resume)
+    ts, todo = _start(run, resume)
+    if not todo:
+        return ts
     logger = RunLogger(run_dir, cfg.iterations, tensorboard=tensorboard, stream=stream, start_iteration=run.it)
     if logger.dropped_rows:
         print(f"metrics.csv: dropped {logger.dropped_rows} row(s) logged after iteration {run.it}", file=stream,
@@ -132,22 +179,33 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
         while run.it < cfg.iterations:
             _refuse_stop_before_first(run, stop)
             ts, metrics, times = _iterate(run, ts)
-            progressed = _guard(run, ts, metrics, guard)
-            if progressed and (run.it % cfg.log_every == 0 or run.it == cfg.iterations):
-                _log(run, logger, ts, metrics, times, guard)
-            if _save_or_stop(run, ts, progressed, max_minutes, stop, artifact_minutes):
+            step = _guard(run, ts, metrics, guard)
+            host_m = None
+            # a skipped iteration's row is always written (with its guard flag): no gap in metrics.csv
+            if (step.progressed and (step.new_it % cfg.log_every == 0 or step.new_it == cfg.iterations)) or \
+                    (step.skipped and (step.progressed or step.stop_now)):
+                host_m = _log(run, logger, ts, metrics, times, guard, step.row_it)
+            if step.stop_now:
+                _stop_nonfinite(run, ts, guard, step, host_m)
+            run.it = step.new_it
+            if _save_or_stop(run, ts, step.progressed, max_minutes, stop, artifact_minutes):
                 break
     finally:
         logger.close()
+    print(final_summary(run_dir, run.it, cfg.iterations, env_steps_of(ts), time.perf_counter() - run.t0,
+                        logger.last.get("rollout/reward"), run.last_saved), file=stream, flush=True)
     return ts
 
 
-def _start(run: _Run, resume) -> TrainingState:
-    """The state to continue from (a checkpoint, else the artifact) or a fresh one; the config."""
+def _start(run: _Run, resume) -> tuple[TrainingState, bool]:
+    """The state to continue from (a checkpoint, else the artifact) or a fresh one, the run id,
+    the config; ``(state, False)`` when the resumed run is already finished (nothing written)."""
     cfg, trainer, stream = run.cfg, run.trainer, run.stream
     if resume is not None:
         src = resume_source(resume)
         _check_horizon(cfg, src.iteration, src.path)
+        run.run_id = source_run_id(src)
+        _refuse_other_run(run.run_dir, resume, run.run_id)
         ts = None
         if src.kind == "checkpoint":
             try:
@@ -160,21 +218,29 @@ def _start(run: _Run, resume) -> TrainingState:
                 src = resume_source(art)
         if ts is None:
             ts = restore_artifact(src.path, trainer)
+        elif run.last_saved is not None:  # healing may have fallen back to an older checkpoint
+            run.run_id = checkpoint_run_id(run.last_saved) or run.run_id
+        run.run_id = run.run_id or new_run_id()  # a run saved before run ids existed gets one now
         run.it = int(jax.device_get(ts.iteration))
         _check_horizon(cfg, run.it, run.last_saved or src.path)
         how = " (env states re-reset)" if run.last_saved is None else ""
         print(f"resumed from {run.last_saved or src.path} at iteration {run.it}{how}", file=stream, flush=True)
+        if run.it >= cfg.iterations:  # nothing is written
+            print(f"nothing to do: the run is at iteration {run.it} of {cfg.iterations} (continue it with "
+                  f"--iterations N > {run.it})", file=stream, flush=True)
+            return ts, False
     else:
         _refuse_existing_run(run.run_dir)
+        run.run_id = new_run_id()
         ts = trainer.init()
         jax.block_until_ready(ts)
         run.it = 0
         print(f"init (env reset of {cfg.ppo.num_envs} envs): compile {trainer.compile_s.get('init', 0):.1f}s, "
               f"total {time.perf_counter() - run.t0:.1f}s", file=stream, flush=True)
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run.run_dir / "config.json", json.dumps(config_to_dict(cfg), indent=2))
+    atomic_write_text(run.run_dir / "config.json", json.dumps({"run_id": run.run_id, **config_to_dict(cfg)}, indent=2))
     run.saved_it = run.it if run.last_saved is not None else None
-    return ts
+    return ts, True
 
 
 def _refuse_stop_before_first(run: _Run, stop: StopSignals) -> None:
@@ -206,10 +272,10 @@ def _iterate(run: _Run, ts):
     return ts, metrics, (t_roll, t_upd)
 
 
-def _guard(run: _Run, ts, metrics, guard: NonfiniteGuard) -> bool:
-    """Non-finite: a skipped update (the update's guard) or a state that went bad. Advances
-    ``run.it``; True when the iteration counter moved."""
-    cfg, run_dir, it = run.cfg, run.run_dir, run.it
+def _guard(run: _Run, ts, metrics, guard: NonfiniteGuard) -> _Step:
+    """Non-finite: a skipped update (the update's guard) or a state that went bad (raises at
+    once). Counts the skip; ``run.it`` is advanced by the loop after the row is logged."""
+    it = run.it
     guard_m = {GUARD_METRIC: float(jax.device_get(metrics[GUARD_METRIC]))} if GUARD_METRIC in metrics else {}
     bad = nonfinite_fields(ts)
     if bad:
@@ -217,23 +283,17 @@ def _guard(run: _Run, ts, metrics, guard: NonfiniteGuard) -> bool:
             f"the update of iteration {it + 1} left non-finite values in {', '.join(bad)} (it was not "
             f"skipped); nothing saved; last good checkpoint: {run.last_saved or 'none'}")
     new_it = int(jax.device_get(ts.iteration))
-    if guard.observe(max(new_it, it + 1), guard_m):
-        if run.saved_it != new_it:  # the state is finite (checked above); keep=0: older ones stay
-            run.last_saved, run.saved_it = save_checkpoint(run_dir, ts, cfg, keep=0), new_it
-            save_artifact(run_dir, ts, cfg)
-        path = run.last_saved
-        raise TrainingError(
-            f"{guard.in_row} updates in a row were non-finite and skipped (iterations "
-            f"{guard.first_in_row}-{max(new_it, it + 1)}; limit max_nonfinite={cfg.max_nonfinite}); "
-            f"stopped. The last good state is saved as {path} (older checkpoints kept); look at "
-            f"{run_dir / 'metrics.csv'}, then e.g. lower ppo.learning_rate and --resume {run_dir}")
-    run.it = new_it
-    return new_it > it
+    row_it = max(new_it, it + 1)  # the iteration this update was (a skip may not count it)
+    stop_now = guard.observe(row_it, guard_m)
+    return _Step(new_it, row_it, new_it > it, NonfiniteGuard.skipped(guard_m), stop_now)
 
 
-def _log(run: _Run, logger: RunLogger, ts, metrics, times, guard: NonfiniteGuard) -> None:
+def _log(run: _Run, logger: RunLogger, ts, metrics, times, guard: NonfiniteGuard, row_it: int) -> dict:
+    """The row of iteration ``row_it`` (the trainer's diag/first_step/* metrics left out); returns
+    every metric on the host (the diagnostics included, for the non-finite stop's advice)."""
     cfg, (t_roll, t_upd) = run.cfg, times
-    m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    host_m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    m = {k: v for k, v in host_m.items() if not k.startswith(DIAG_PREFIX)}
     m["guard/nonfinite_total"] = float(guard.total)
     m["time/rollout_s"] = t_roll
     m["time/update_s"] = t_upd
@@ -241,7 +301,24 @@ def _log(run: _Run, logger: RunLogger, ts, metrics, times, guard: NonfiniteGuard
     m["time/compile_s"] = sum(run.trainer.compile_s.values())
     m["perf/env_steps_per_s"] = cfg.ppo.num_envs * cfg.ppo.rollout_steps / max(t_roll + t_upd, 1e-9)
     m["perf/env_steps_per_s_per_device"] = m["perf/env_steps_per_s"] / cfg.devices
-    logger.log(run.it, env_steps_of(ts), m)
+    logger.log(row_it, env_steps_of(ts), m)
+    return host_m
+
+
+def _stop_nonfinite(run: _Run, ts, guard: NonfiniteGuard, step: _Step, host_m: dict | None) -> None:
+    """``max_nonfinite`` skipped updates in a row: save the last good (finite) state, then
+    TrainingError naming the setting most likely at fault (``runctl.nonfinite_advice``)."""
+    cfg, run_dir = run.cfg, run.run_dir
+    if run.saved_it != step.new_it:  # the state is finite (checked by _guard); keep=0: older ones stay
+        run.last_saved = save_checkpoint(run_dir, ts, cfg, keep=0, run_id=run.run_id)
+        run.saved_it = step.new_it
+        save_artifact(run_dir, ts, cfg, run_id=run.run_id)
+    advice = nonfinite_advice(cfg, host_m or {}, run_dir)
+    raise TrainingError(
+        f"{guard.in_row} updates in a row were non-finite and skipped (iterations "
+        f"{guard.first_in_row}-{step.row_it}; limit max_nonfinite={cfg.max_nonfinite}); "
+        f"stopped. The last good state is saved as {run.last_saved} (older checkpoints kept); "
+        f"{advice} (the skipped rows are in {run_dir / 'metrics.csv'})")
 
 
 def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, stop: StopSignals,
@@ -253,14 +330,14 @@ def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, st
     stopping = stop.signum is not None
     due = progressed and ((cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or it == cfg.iterations)
     if (due or out_of_time or stopping) and run.saved_it != it:
-        path = save_checkpoint(run.run_dir, ts, cfg, keep=cfg.keep_checkpoints)
-        art = save_artifact(run.run_dir, ts, cfg)
+        path = save_checkpoint(run.run_dir, ts, cfg, keep=cfg.keep_checkpoints, run_id=run.run_id)
+        art = save_artifact(run.run_dir, ts, cfg, run_id=run.run_id)
         print(f"saved {path} (+ {art.name}/)", file=stream, flush=True)
         run.last_saved, run.saved_it = path, it
         run.artifact_t = time.perf_counter()
     elif artifact_minutes and progressed and time.perf_counter() - run.artifact_t >= 60.0 * artifact_minutes:
         tw = time.perf_counter()
-        art = save_artifact(run.run_dir, ts, cfg)
+        art = save_artifact(run.run_dir, ts, cfg, run_id=run.run_id)
         run.artifact_t = time.perf_counter()
         print(f"artifact at iteration {it} ({art}, every {artifact_minutes:g} min): written in "
               f"{run.artifact_t - tw:.2f}s", file=stream, flush=True)
@@ -274,3 +351,21 @@ def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, st
               file=stream, flush=True)
         return True
     return False
+
+
+def final_summary(run_dir: Path, iteration: int, total: int, env_steps: int, seconds: float,
+                  reward: float | None, checkpoint: Path | None) -> str:
+    """The lines a finished (or time-limited) call ends on: what was done, where the run is,
+    and the next commands."""
+    r = f"{reward:+.4f}" if reward is not None and reward == reward else "-"
+    where = f"{run_dir} (latest checkpoint {checkpoint.name}, artifact/)" if checkpoint else str(run_dir)
+    more = f" (continue: python -m experiments.train --resume {run_dir})" if iteration < total else ""
+    return "\n".join([
+        f"done: iteration {iteration} of {total}{more}, {env_steps:,} env steps, {seconds / 60:.1f} min in this "
+        f"call, reward per step {r} (last logged iteration)",
+        f"run: {where}",
+        "next:",
+        f"  python -m experiments.export {run_dir} --out {run_dir / 'policy.onnx'}",
+        f"  python -m experiments.evaluate --policy {run_dir} --out {run_dir / 'eval'} --protocol all",
+        f"  python -m experiments.render --policy {run_dir} --out {run_dir / 'rollout.mp4'}",
+        f"  python -m experiments.train --resume {run_dir} --iterations {max(total, iteration) * 2}"])
