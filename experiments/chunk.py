@@ -42,6 +42,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO / "src") not in sys.path:  # the package need not be installed (a bare GPU machine)
+    sys.path.insert(0, str(REPO / "src"))
 RUN_NAME = "moe_lafan"
 POLICY_DIR = REPO / "policies" / RUN_NAME
 SHARED_RUNS = REPO.parent / "shared" / "runs"
@@ -129,7 +131,6 @@ def freeze_code(home: Path) -> Path:
 
 def _iteration_of(path: Path) -> int:
     """The iteration a resume source stands at (-1 when unreadable)."""
-    sys.path.insert(0, str(REPO / "src"))
     from stablemimic_jax.runs.checkpoint import resume_source
     try:
         return resume_source(path).iteration
@@ -157,12 +158,12 @@ def resume_candidates(home: Path, policy_dir: Path | None = None, shared_runs: P
     under ``shared_runs`` (default ``SHARED_RUNS``)."""
     policy_dir = POLICY_DIR if policy_dir is None else policy_dir
     shared_runs = SHARED_RUNS if shared_runs is None else shared_runs
-    sys.path.insert(0, str(REPO / "src"))
     from stablemimic_jax.runs.artifact import find_artifact
     found: list[tuple[int, Path]] = []
     local = home / "runs" / RUN_NAME
-    if local.is_dir() and _iteration_of(local) >= 0:
-        found.append((_iteration_of(local), local))
+    local_it = _iteration_of(local) if local.is_dir() else -1
+    if local_it >= 0:
+        found.append((local_it, local))
     arts = []
     if find_artifact(policy_dir) is not None:
         arts.append(policy_dir)
@@ -189,7 +190,6 @@ def default_train_args(home: Path, source: Path | None = None) -> list[str]:
         if out.exists():  # a stale run of an older source: keep it aside, never mix two runs
             out.rename(out.with_name(f"{RUN_NAME}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
         return ["--resume", str(source), "--out", str(out)]
-    sys.path.insert(0, str(REPO / "src"))
     from stablemimic_jax.paths import lafan_dir
     lafan = lafan_dir().resolve()
     dance = sorted(lafan.glob("dance*.csv"))
@@ -300,7 +300,6 @@ def _last_lines(path: Path, n: int) -> list[str]:
 def _newest_artifact(job: dict) -> tuple[int, float] | None:
     if not job.get("run_dir"):
         return None
-    sys.path.insert(0, str(REPO / "src"))
     from stablemimic_jax.runs.artifact import find_artifact
     art = find_artifact(Path(job["run_dir"]))
     if art is None:
@@ -337,7 +336,6 @@ def poll(home: Path, seconds: float, stream=None) -> int:
 # ====================================================================== collect
 def collect(home: Path, dest: Path, log_lines: int = 400) -> list[Path]:
     job = _read_job(home)
-    sys.path.insert(0, str(REPO / "src"))
     from stablemimic_jax.runs.artifact import find_artifact, read_manifest
     run = Path(job["run_dir"]) if job.get("run_dir") else None
     art = find_artifact(run) if run is not None else None
