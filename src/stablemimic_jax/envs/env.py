@@ -96,6 +96,8 @@ class State:
     rand: Randomization
     start_library: jax.Array  # () int32 0: command (tracking reset), 1: get-up (recovery reset)
     ep_return: jax.Array
+    ep_track: jax.Array      # () normalized tracking kernel K_cmd / sum(w) summed over the tracking-regime steps
+    ep_budget: jax.Array     # () int32 steps this episode could last (horizon, or the command's frames left)
     rng: jax.Array
     reward: jax.Array
     done: jax.Array          # () float32: episode ended (failure or time-out) this step
@@ -279,7 +281,9 @@ class G1Env:
             get_frame=get_frame, align_xy=align, steps=zero, err_steps=zero, trans_steps=zero,
             recovered_like=recovered_like, last_action=jnp.zeros(self.num_joints), push_countdown=push, rand=rand,
             start_library=is_recovery.astype(jnp.int32),
-            ep_return=jnp.zeros(()), rng=ks[6], reward=jnp.zeros(()), done=jnp.zeros(()),
+            ep_return=jnp.zeros(()), ep_track=jnp.zeros(()),
+            ep_budget=jnp.minimum(self.horizon, self.cmd.lengths[cmd_clip] - 1 - cmd_frame).astype(jnp.int32),
+            rng=ks[6], reward=jnp.zeros(()), done=jnp.zeros(()),
             truncation=jnp.zeros(()), info=self._empty_info())
         frame_a, frame_c, crit = self._observe(state, ks[7])
         # The history starts filled with the first frame (no zero padding the robot never sees).
@@ -352,12 +356,24 @@ class G1Env:
         """
         rng, k_push, k_obs, k_reset, k_cd = jax.random.split(state.rng, 5)
         data, action, push_countdown = self._physics(state, action, k_push, k_cd)
+        nxt, info, reward, phases = self.successor(state, data, action, push_countdown, k_obs)
+        return self._reset_done(nxt, info, reward, phases["reg"], rng, k_reset, sampler, reset_state)
+
+    def successor(self, state: State, data, action, push_countdown, k_obs, contact_terms: bool = True):
+        """Phases 2-6 on a given successor physics state ``data`` (positions and velocities
+        computed): references, terms, regimes, rewards, observations; no reset. Returns
+        ``(next state, info, reward, phases)`` with ``phases = {ref, kern, reg}``.
+
+        The env's step calls it after the MJX substeps; the world-model learner
+        (`learning.wm`) calls it on a predicted state, where it is the analytic, differentiable
+        reward: ``contact_terms=False`` then leaves out the two terms a kinematic state cannot
+        give (``self_collision`` reads the collision pass, ``power`` the actuator forces)."""
         ref = self._references(state, data)
         kern = self._terms(ref)
         reg = self._regimes(state, data, ref, kern)
-        reward, terms = self._rewards(state, data, action, kern, reg)
+        reward, terms = self._rewards(state, data, action, kern, reg, contact_terms)
         nxt, info = self._observations(state, data, action, push_countdown, ref, kern, reg, reward, terms, k_obs)
-        return self._reset_done(nxt, info, reward, reg, rng, k_reset, sampler, reset_state)
+        return nxt, info, reward, dict(ref=ref, kern=kern, reg=reg)
 
     def _physics(self, state: State, action, k_push, k_cd):
         """Push (domain randomization), clipped action -> PD targets, the substeps, kinematics."""
@@ -435,15 +451,19 @@ class G1Env:
         return dict(err_steps=err_steps, recovery_failed=recovery_failed, recovered=recovered, new_align=new_align,
                     trans_steps=trans_steps, new_regime=new_regime, in_track=in_track, tracking_ends=ends,
                     tracking_failed=tracking_failed, nan=nan, failed=failed,
-                    steps=steps, done=done, truncation=truncation)
+                    steps=steps, timeout=timeout, done=done, truncation=truncation)
 
-    def _rewards(self, state: State, data, action, kern: dict, reg: dict):
-        """The named-term table of `rewards.py` (per-second weights x dt); zero on a non-finite state."""
+    def _rewards(self, state: State, data, action, kern: dict, reg: dict, contact_terms: bool = True):
+        """The named-term table of `rewards.py` (per-second weights x dt); zero on a non-finite state.
+        ``contact_terms=False``: ``self_collision`` and ``power`` are 0 (a kinematic state, `successor`)."""
+        zero = jnp.zeros(())
         ctx = R.RewardContext(
             regime=state.regime, alpha=self._transition_alpha(reg["trans_steps"]), k_cmd=kern["k_cmd"],
             k_get=kern["k_get"], action=action, last_action=state.last_action, joint_pos=data.qpos[7:],
-            soft_lo=self.soft_lo, soft_hi=self.soft_hi, self_contacts=self._self_collisions(data),
-            joint_power=jnp.sum(jnp.abs(data.actuator_force * data.qvel[6:])), recovered=reg["recovered"])
+            soft_lo=self.soft_lo, soft_hi=self.soft_hi,
+            self_contacts=self._self_collisions(data) if contact_terms else zero,
+            joint_power=jnp.sum(jnp.abs(data.actuator_force * data.qvel[6:])) if contact_terms else zero,
+            recovered=reg["recovered"])
         reward, terms = R.compute(ctx, self.cfg.rewards, self.dt)
         nan = reg["nan"]
         return jnp.where(nan, 0.0, reward), {k: jnp.where(nan, 0.0, v) for k, v in terms.items()}
@@ -457,7 +477,9 @@ class G1Env:
         nxt = state.replace(data=data, regime=reg["new_regime"], cmd_frame=ref["cmd_frame"],
                             get_frame=ref["get_frame"], align_xy=reg["new_align"], steps=reg["steps"],
                             err_steps=reg["err_steps"], trans_steps=reg["trans_steps"], last_action=action,
-                            push_countdown=push_countdown)
+                            push_countdown=push_countdown,
+                            ep_track=state.ep_track + jnp.where(state.regime == TRACKING, kern["k_cmd"], 0.0)
+                            / self.cfg.rewards.kernel.total_weight)
         frame_a, frame_c, crit = self._observe(nxt, k_obs)
         nxt = nxt.replace(actor_hist=jnp.concatenate([state.actor_hist[1:], frame_a[None]]),
                           critic_hist=jnp.concatenate([state.critic_hist[1:], frame_c[None]]))
@@ -481,6 +503,9 @@ class G1Env:
             recovered=reg["recovered"], recovery_failed=reg["recovery_failed"],
             tracking_failed=reg["tracking_failed"], failed=reg["failed"], timeout=reg["truncation"],
             episode_length=reg["steps"], episode_return=state.ep_return + reward,
+            # normalized tracking return of the episode: sum of K_cmd / sum(w) over its tracking
+            # steps / the steps it could have lasted; 1 = the whole command tracked perfectly
+            episode_tracking_return=nxt.ep_track / jnp.maximum(state.ep_budget, 1),
             start_library=state.start_library,
             # MuJoCo Warp budget overflow bits of this step's substeps (0 under jax; physics.py)
             physics_overflow=P.overflow(data),
@@ -513,5 +538,5 @@ class G1Env:
                     termination={n: b for n in TERMINATION_CAUSES}, sampler_library=i, sampler_bin=i,
                     **terms, gate_target=jnp.array([1.0, 0.0]), regime=i,
                     is_transition=b, recovered=b, recovery_failed=b, tracking_failed=b, failed=b, timeout=b,
-                    episode_length=i, episode_return=f, start_library=i, physics_overflow=i,
+                    episode_length=i, episode_return=f, episode_tracking_return=f, start_library=i, physics_overflow=i,
                     final_critic_obs=jnp.zeros(self.layout.critic_size))

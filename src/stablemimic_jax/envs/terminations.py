@@ -77,3 +77,16 @@ TERMINATION_CAUSES = TRACKING_TERMS + ("recovery_timeout", "recovery_success", "
 def evaluate(ctx: TerminationContext, rg: RegimeConfig) -> dict[str, jax.Array]:
     """``{name: () bool}``: whether each term's error passes its threshold this step."""
     return {t.name: jnp.any(t.error(ctx) > t.threshold) for t in termination_terms(rg)}
+
+
+def soft_survival(ctx: TerminationContext, rg: RegimeConfig, temperature: float) -> jax.Array:
+    """() in (0, 1): the tracking terminations as sigmoids around their thresholds, the survival
+    weight of a world-model rollout (`learning.wm`): the product over the table's terms (and
+    over a term's elements, e.g. each end-effector) of ``sigmoid((threshold - error) /
+    (temperature * threshold))``: 0.5 at the threshold, ~1 well inside it. Differentiable,
+    where `evaluate`'s hard ends are not; the caller applies it in the tracking regime only."""
+    out = jnp.ones(())
+    for t in termination_terms(rg):
+        err = jnp.atleast_1d(t.error(ctx))
+        out = out * jnp.prod(jax.nn.sigmoid((t.threshold - err) / (temperature * t.threshold)))
+    return out

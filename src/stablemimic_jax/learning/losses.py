@@ -153,6 +153,28 @@ def adaptive_lr(lr: jax.Array | float, kl: jax.Array | float, desired_kl: float 
     return jnp.clip(lr, lr_min, lr_max)
 
 
+def gate_losses(aux: dict, gate_target: jax.Array, regime: jax.Array, dones: jax.Array,
+                is_transition: jax.Array, config: PPOLossConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The three gate terms with their coefficients, on a time-major ``(T, B)`` batch of actor
+    outputs (``aux`` of ``MoEActor``) with the privileged regime labels; shared by PPO
+    (``ppo_loss``, on the rollout) and the world-model learner (``learning.wm``, on imagined
+    states). ``gate_ce_coef * L_gate(c_i: transition_ce_weight on transition samples) +
+    consistency_coef * L_cons + alignment_coef * L_align``. The Single-MLP actor (no gate in
+    ``aux``) gives 0 for every term. Returns ``(weighted sum, {gate_ce, gate_consistency,
+    expert_alignment, gate_motion_weight})``."""
+    dtype = gate_target.dtype
+    if "gate_logits" not in aux:
+        zero = jnp.zeros((), dtype)
+        return zero, dict(gate_ce=zero, gate_consistency=zero, expert_alignment=zero, gate_motion_weight=zero)
+    c = 1.0 + (config.transition_ce_weight - 1.0) * is_transition.astype(dtype)
+    gate_ce = gate_cross_entropy(aux["gate_logits"], gate_target, c)
+    consistency = gate_temporal_consistency(aux["gate_weights"], regime, dones)
+    alignment = transition_expert_alignment(aux["expert_means"], is_transition)
+    total = config.gate_ce_coef * gate_ce + config.consistency_coef * consistency + config.alignment_coef * alignment
+    return total, dict(gate_ce=gate_ce, gate_consistency=consistency, expert_alignment=alignment,
+                       gate_motion_weight=jnp.mean(aux["gate_weights"][..., GATE_MOTION]))
+
+
 class PPOBatch(NamedTuple):
     """Time-major rollout minibatch ``(T, B, ...)`` for ``ppo_loss`` (old = stored at rollout)."""
 
@@ -200,19 +222,10 @@ def ppo_loss(params: Any, networks: Networks, normalizer_params: NormalizerParam
     if config.entropy_reduction == "mean":
         ent = ent / mean.shape[-1]
 
-    zero = jnp.zeros((), mean.dtype)
-    if "gate_logits" in aux:
-        c = 1.0 + (config.transition_ce_weight - 1.0) * batch.is_transition.astype(mean.dtype)
-        gate_ce = gate_cross_entropy(aux["gate_logits"], batch.gate_target, c)
-        consistency = gate_temporal_consistency(aux["gate_weights"], batch.regime, batch.dones)
-        alignment = transition_expert_alignment(aux["expert_means"], batch.is_transition)
-        motion_weight = jnp.mean(aux["gate_weights"][..., GATE_MOTION])
-    else:
-        gate_ce = consistency = alignment = motion_weight = zero
-
-    loss = (surrogate + config.value_coef * v_loss - config.entropy_coef * ent
-            + config.gate_ce_coef * gate_ce + config.consistency_coef * consistency
-            + config.alignment_coef * alignment)
+    gate_loss, g = gate_losses(aux, batch.gate_target, batch.regime, batch.dones, batch.is_transition, config)
+    gate_ce, consistency, alignment, motion_weight = (g["gate_ce"], g["gate_consistency"], g["expert_alignment"],
+                                                      g["gate_motion_weight"])
+    loss = surrogate + config.value_coef * v_loss - config.entropy_coef * ent + gate_loss
 
     ratio = jnp.exp(new_log_prob - batch.log_prob)
     metrics = {

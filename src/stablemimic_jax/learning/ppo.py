@@ -70,6 +70,55 @@ def _first_step_diagnostics(lm: dict) -> dict:
     return {f"{DIAG_PREFIX}{k}": jnp.reshape(lm[k], (-1,))[0] for k in keys}
 
 
+# ====================================================================== real-env metrics
+def rollout_metrics(traj, actor: str) -> dict:
+    """Means of one rollout of the real env (either learner): episodes, why they ended, every
+    reward term per regime, regimes and gate weights. ``traj``: time-major ``rewards``, ``values``,
+    ``dones``, ``regime``, ``motion_weight``, ``gate_target`` and the ``_INFO_KEYS`` of ``info``."""
+    info = traj.info
+    done = traj.dones > 0
+    m = {
+        "rollout/reward": jnp.mean(traj.rewards),
+        "rollout/reward_task": jnp.mean(info["reward_task"]),
+        "rollout/value": jnp.mean(traj.values),
+        "episode/finished": jnp.sum(done.astype(jnp.float32)),
+        "episode/length": _mean_or_nan(info["episode_length"].astype(jnp.float32), done),
+        "episode/return": _mean_or_nan(info["episode_return"], done),
+        "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
+        "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
+        "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
+        # env steps whose substeps overflowed a MuJoCo Warp budget (always 0 under jax)
+        "counts/physics_overflow": jnp.sum((info["physics_overflow"] != 0).astype(jnp.float32)),
+    }  # recovery successes and time-outs: term/recovery_success, term/time_out below
+    # Episode length by the regime the episode started in (tracking / recovery reset).
+    for lib, name in ((0, "tracking"), (1, "recovery")):
+        m[f"episode/length_{name}"] = _mean_or_nan(info["episode_length"].astype(jnp.float32),
+                                                  done & (info["start_library"] == lib))
+    # Normalized tracking return of the episodes started on the command (1 = the command tracked
+    # perfectly for as long as the episode could last; an early fall scores low).
+    m["episode/normalized_tracking_return"] = _mean_or_nan(info["episode_tracking_return"],
+                                                           done & (info["start_library"] == 0))
+    # Why episodes ended (and recovery successes), counted over the rollout.
+    for cause, flag in info["termination"].items():
+        m[f"term/{cause}"] = jnp.sum(flag.astype(jnp.float32))
+    # Every reward term's mean per step (x dt already), overall and per regime.
+    for term, value in info["reward_terms"].items():
+        m[f"reward/{term}"] = jnp.mean(value)
+        for k, name in enumerate(REGIME_NAMES):
+            m[f"reward_{name}/{term}"] = _mean_or_nan(value, traj.regime == k)
+    for k, name in enumerate(REGIME_NAMES):
+        in_k = traj.regime == k
+        m[f"regime/frac_{name}"] = jnp.mean(in_k.astype(jnp.float32))
+        if actor == "moe":
+            m[f"gate/motion_weight_{name}"] = _mean_or_nan(traj.motion_weight, in_k)
+    if actor == "moe":
+        # By gate target instead of regime: recovered-like recovery resets carry target (1, 0),
+        # so the recovery-regime mean mixes both targets.
+        m["gate/motion_weight_target_recovery"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 1] > 0.5)
+        m["gate/motion_weight_target_motion"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 0] > 0.5)
+    return m
+
+
 # ====================================================================== state
 @struct.dataclass
 class TrainingState:
@@ -114,6 +163,7 @@ class Transition(NamedTuple):
 
 
 _INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
+              "episode_tracking_return",
               "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin",
               "physics_overflow")
 
@@ -385,44 +435,8 @@ class Trainer:
         return ok, jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
 
     def _metrics(self, traj: Transition, lm: dict, lr) -> dict:
-        """Means of the rollout (episodes, reward terms per regime, gate weights) and the epochs."""
-        info = traj.info
-        done = traj.dones > 0
-        m = {
-            "rollout/reward": jnp.mean(traj.rewards),
-            "rollout/reward_task": jnp.mean(info["reward_task"]),
-            "rollout/value": jnp.mean(traj.values),
-            "episode/finished": jnp.sum(done.astype(jnp.float32)),
-            "episode/length": _mean_or_nan(info["episode_length"].astype(jnp.float32), done),
-            "episode/return": _mean_or_nan(info["episode_return"], done),
-            "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
-            "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
-            "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
-            # env steps whose substeps overflowed a MuJoCo Warp budget (always 0 under jax)
-            "counts/physics_overflow": jnp.sum((info["physics_overflow"] != 0).astype(jnp.float32)),
-        }  # recovery successes and time-outs: term/recovery_success, term/time_out below
-        # Episode length by the regime the episode started in (tracking / recovery reset).
-        for lib, name in ((0, "tracking"), (1, "recovery")):
-            m[f"episode/length_{name}"] = _mean_or_nan(info["episode_length"].astype(jnp.float32),
-                                                      done & (info["start_library"] == lib))
-        # Why episodes ended (and recovery successes), counted over the rollout.
-        for cause, flag in info["termination"].items():
-            m[f"term/{cause}"] = jnp.sum(flag.astype(jnp.float32))
-        # Every reward term's mean per step (x dt already), overall and per regime.
-        for term, value in info["reward_terms"].items():
-            m[f"reward/{term}"] = jnp.mean(value)
-            for k, name in enumerate(REGIME_NAMES):
-                m[f"reward_{name}/{term}"] = _mean_or_nan(value, traj.regime == k)
-        for k, name in enumerate(REGIME_NAMES):
-            in_k = traj.regime == k
-            m[f"regime/frac_{name}"] = jnp.mean(in_k.astype(jnp.float32))
-            if self.cfg.actor == "moe":
-                m[f"gate/motion_weight_{name}"] = _mean_or_nan(traj.motion_weight, in_k)
-        if self.cfg.actor == "moe":
-            # By gate target instead of regime: recovered-like recovery resets carry target (1, 0),
-            # so the recovery-regime mean mixes both targets.
-            m["gate/motion_weight_target_recovery"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 1] > 0.5)
-            m["gate/motion_weight_target_motion"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 0] > 0.5)
+        """Means of the rollout (`rollout_metrics`) and of the epochs."""
+        m = rollout_metrics(traj, self.cfg.actor)
         for k in ("loss", "surrogate", "value", "entropy", "gate_ce", "gate_consistency", "expert_alignment"):
             m[f"loss/{k}"] = jnp.mean(lm[k])
         m["ppo/approx_kl"] = jnp.mean(lm["approx_kl"])
