@@ -1,13 +1,14 @@
-"""Train a StableMimic G1 policy with PPO in MJX.
+"""Train a StableMimic G1 policy in MJX, with PPO (the paper's) or the world-model learner.
 
-    python -m experiments.train {moe,mlp,tracking_only} [--preset smoke] [--num-envs N]
+    python -m experiments.train {moe,mlp,tracking_only} [--preset smoke] [--learner ppo|wm] [--num-envs N]
         [--iterations N] [--motions CMD_PATHS...] [--getup-motions PATHS...] [--out DIR]
         [--resume DIR] [--seed S] [--set key=value ...] [--dry-run]
 
 Presets: ``moe`` (the paper's MoE actor and gate losses), ``mlp`` (Single-MLP actor, same
 env/critic/PPO), ``tracking_only`` (BeyondMimic-style baseline: no recovery resets, MLP actor, no
 gate losses); ``--preset smoke`` shrinks any of them to a few-minute CPU run (32 envs, 3
-iterations). ``--set`` takes dotted config keys, e.g. ``--set ppo.entropy_coef=0.005
+iterations). ``--learner wm`` trains the same actor, critic and gate losses with the world-model
+learner (``stablemimic_jax.learning.wm``; its numbers are ``wm.*`` keys of ``--set``). ``--set`` takes dotted config keys, e.g. ``--set ppo.entropy_coef=0.005
 env.reset.recovery_fraction=0.3 clip_frames=500 checkpoint_every=100``.
 
 Motions default to the embedded ``motions/dance_default.csv`` (command) and
@@ -54,6 +55,7 @@ from stablemimic_jax.runs import checkpoint as C
 from stablemimic_jax import config as Cfg
 from stablemimic_jax.runs import train as T
 from stablemimic_jax.learning import ppo as TR
+from stablemimic_jax.learning.wm import make_trainer
 from stablemimic_jax.motion.io import MotionFormatError
 from stablemimic_jax.runs.runctl import Interrupted, TrainingError
 
@@ -64,6 +66,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("method", nargs="?", choices=Cfg.PRESETS,
                     help="method preset (optional with --resume: the run's own preset is used)")
     ap.add_argument("--preset", choices=Cfg.SIZES, help="size preset (default full)")
+    ap.add_argument("--learner", choices=Cfg.CHOICES["learner"],
+                    help="ppo (the paper's, default) or wm (the world-model learner, learning/wm.py)")
     ap.add_argument("--num-envs", type=int, help="parallel envs (must be divisible by ppo.minibatches)")
     ap.add_argument("--iterations", type=int, help="total PPO iterations of the run")
     ap.add_argument("--motions", nargs="+", metavar="PATH", help="command motion files (.csv/.npz/dir)")
@@ -120,6 +124,9 @@ def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
             raise ValueError(f"--resume {args.resume} is a {cfg.preset!r} run, not {args.method!r}")
         if args.preset is not None and args.preset != cfg.size:
             raise ValueError(f"--resume {args.resume} is a {cfg.size!r}-size run; --preset cannot change when resuming")
+        if args.learner is not None and args.learner != cfg.learner:
+            raise ValueError(f"--resume {args.resume} is a {cfg.learner!r}-learner run; --learner cannot change "
+                             "when resuming")
         cfg, moved = Cfg.relocate_motions(dataclasses.replace(cfg, **fields))
         if moved:
             print(f"motions: {len(moved)} file(s) not at their saved paths, found by name here "
@@ -138,6 +145,8 @@ def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
         fields["motions"] = _resolve(args.motions)
     if args.getup_motions:
         fields["getup_motions"] = _resolve(args.getup_motions)
+    if args.learner is not None:
+        fields["learner"] = args.learner
     return Cfg.make_config(args.method, args.preset or "full", list(args.overrides), num_envs=args.num_envs,
                            **fields)
 
@@ -227,7 +236,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       f"--iterations N > {at})")
                 return 0
         t0 = time.perf_counter()
-        trainer = TR.Trainer(cfg)  # loads and checks the motions, builds env + networks; no compile
+        trainer = make_trainer(cfg)  # loads and checks the motions, builds env + networks; no compile
         build_s = time.perf_counter() - t0
     except (ValueError, MotionFormatError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -238,13 +247,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     p = cfg.ppo
     cmd, get = trainer.env.cmd, trainer.env.get
-    print(f"preset {cfg.preset} ({cfg.size}), actor {cfg.actor}: {p.num_envs} envs x {p.rollout_steps} steps, "
-          f"{p.epochs} epochs x {p.minibatches} minibatches, {cfg.iterations} iterations, seed {cfg.seed}")
+    if cfg.learner == "wm":
+        w = cfg.wm
+        print(f"preset {cfg.preset} ({cfg.size}), actor {cfg.actor}, learner wm: {p.num_envs} envs x {w.collect_steps} "
+              f"steps collected per iteration into a {w.buffer_size:,}-transition buffer, {w.model_fits} model fits "
+              f"x {w.model_batch} windows of {w.model_window}, 1 policy step through {w.horizon} imagined steps "
+              f"from {w.policy_batch} states, {w.critic_fits} critic fits; {cfg.iterations} iterations "
+              f"({w.iterations_per_call} per call), seed {cfg.seed}")
+    else:
+        print(f"preset {cfg.preset} ({cfg.size}), actor {cfg.actor}: {p.num_envs} envs x {p.rollout_steps} steps, "
+              f"{p.epochs} epochs x {p.minibatches} minibatches, {cfg.iterations} iterations, seed {cfg.seed}")
     print(f"command motions: {cmd.num_clips} clip(s), {int(cmd.lengths.sum())} frames "
           f"({_names(cmd.clip_names)}); get-up: {get.num_clips} clip(s), {int(get.lengths.sum())} frames "
           f"({_names(get.clip_names)}); recovery reset fraction {cfg.env.reset.recovery_fraction}")
     print(f"built env and networks in {build_s:.1f}s")
-    if cfg.size == "full":
+    if cfg.size == "full" and cfg.learner == "ppo":
         start = C.resume_source(args.resume).iteration if args.resume is not None else 0
         print(plan(cfg, trainer, start), flush=True)
     if args.dry_run:

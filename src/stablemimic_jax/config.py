@@ -30,6 +30,8 @@ CHOICES = {
     "ppo.entropy_reduction": ("mean", "sum"),
     "ppo.grad_clip": ("per_network", "global"),
     "ppo.transition_coef_on": ("gate_ce", "alignment"),
+    "learner": ("ppo", "wm"),
+    "wm.optimizer": ("adam", "muon"),
 }
 
 
@@ -301,6 +303,47 @@ class PPOLossConfig:
 
 
 @dataclass(frozen=True)
+class WMConfig:
+    """The world-model learner (``learner="wm"``, `learning.wm`; the SuperMimic family).
+
+    Each iteration: ``collect_steps`` real env steps (policy mean + N(0, ``action_noise``^2)) into
+    a ring buffer of ``buffer_size`` transitions (``buffer_size // num_envs`` slots per env); then
+    ``model_fits`` world-model steps on ``model_batch`` open-loop windows of ``model_window``
+    steps; one policy step by backpropagation through ``horizon`` imagined steps from
+    ``policy_batch`` buffer states (soft terminations of temperature ``survival_temperature``,
+    the critic bootstrapping at the horizon); ``critic_fits`` critic steps on the imagined
+    TD(lambda) targets. Updates start once ``min_fill`` slots per env are filled.
+    ``iterations_per_call`` iterations run as one compiled program per host call.
+
+    Shared with PPO (one home each): ``ppo.num_envs`` (env count), ``ppo.gamma``, ``ppo.lam``
+    (the critic's lambda), the gate-loss coefficients (``ppo.loss_config()``), ``ppo.init_std``,
+    ``ppo.gate_tau``, ``ppo.obs_clip``, ``ppo.normalizer_std_eps``.
+    """
+
+    collect_steps: int = 2
+    buffer_size: int = 1 << 20
+    min_fill: int = 32
+    iterations_per_call: int = 1
+    model_hidden: tuple[int, ...] = (512, 512, 512)
+    model_window: int = 8
+    model_fits: int = 4
+    model_batch: int = 4096
+    model_lr: float = 3e-4
+    model_max_grad_norm: float = 1.0
+    horizon: int = 32
+    policy_batch: int = 4096
+    policy_lr: float = 3e-4
+    policy_max_grad_norm: float = 1.0
+    critic_lr: float = 1e-3
+    critic_fits: int = 4
+    critic_max_grad_norm: float = 1.0
+    action_noise: float = 0.2         # std of the collection noise (action units), also in imagination
+    survival_temperature: float = 0.1  # soft termination: sigmoid((thr - err) / (temperature * thr))
+    ema: float = 0.995                # EMA of the actor params: the policy evaluated and exported
+    optimizer: str = "adam"           # "adam", or "muon" (optax.contrib.muon on the hidden weight matrices)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run: preset, actor kind, motions, env, learner, loop cadence.
 
@@ -326,8 +369,10 @@ class TrainConfig:
     devices: int = 1                  # local devices the envs are sharded over (data parallel)
     keep_checkpoints: int = 5         # newest complete checkpoints kept (0: all); ~360 MB each at 4096 envs
     max_nonfinite: int = 3            # skipped (non-finite) updates in a row that stop the run
+    learner: str = "ppo"              # "ppo" (the paper's) or "wm" (the world-model learner, WMConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    wm: WMConfig = field(default_factory=WMConfig)
 
 
 def make_config(preset: str = "moe", size: str = "full", overrides: list[str] | tuple[str, ...] = (),
@@ -352,7 +397,10 @@ def make_config(preset: str = "moe", size: str = "full", overrides: list[str] | 
     cfg = TrainConfig(preset=preset, size=size, actor=actor, env=env, ppo=ppo)
     if size == "smoke":
         cfg = dataclasses.replace(cfg, iterations=3, checkpoint_every=0, log_every=1,
-                                  ppo=dataclasses.replace(cfg.ppo, num_envs=32))
+                                  ppo=dataclasses.replace(cfg.ppo, num_envs=32),
+                                  wm=dataclasses.replace(cfg.wm, buffer_size=32 * 64, min_fill=2, model_window=4,
+                                                         model_fits=2, model_batch=64, model_hidden=(128, 128),
+                                                         horizon=8, policy_batch=32, critic_fits=2))
     if num_envs is not None:
         cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, num_envs=num_envs))
     if fields:
@@ -411,7 +459,34 @@ def validate_config(cfg: TrainConfig) -> None:
                  "transition_coef", "normalizer_std_eps"):
         if getattr(p, name) < 0.0:
             errs.append(f"ppo.{name} must be >= 0, got {getattr(p, name)}")
+    w = cfg.wm
+    for name in ("collect_steps", "buffer_size", "min_fill", "iterations_per_call", "model_window", "model_fits",
+                 "model_batch", "horizon", "policy_batch", "critic_fits"):
+        if getattr(w, name) < 1:
+            errs.append(f"wm.{name} must be >= 1, got {getattr(w, name)}")
+    for name in ("model_lr", "policy_lr", "critic_lr", "model_max_grad_norm", "policy_max_grad_norm",
+                 "critic_max_grad_norm", "survival_temperature"):
+        if not getattr(w, name) > 0.0:
+            errs.append(f"wm.{name} must be > 0, got {getattr(w, name)}")
+    if not 0.0 <= w.ema < 1.0:
+        errs.append(f"wm.ema must be in [0, 1), got {w.ema}")
+    if w.action_noise < 0.0:
+        errs.append(f"wm.action_noise must be >= 0, got {w.action_noise}")
+    if not w.model_hidden or any(h < 1 for h in w.model_hidden):
+        errs.append(f"wm.model_hidden must be one or more layer widths >= 1, got {w.model_hidden}")
+    if cfg.learner == "wm" and p.num_envs >= 1:
+        slots = w.buffer_size // p.num_envs
+        need = max(w.min_fill, w.model_window + 1)
+        if slots < need:
+            errs.append(f"wm.buffer_size ({w.buffer_size}) holds {slots} slot(s) per env at ppo.num_envs={p.num_envs}; "
+                        f"the learner needs >= {need} (wm.min_fill, wm.model_window + 1)")
+        if cfg.iterations % w.iterations_per_call:
+            errs.append(f"iterations ({cfg.iterations}) must be a multiple of wm.iterations_per_call "
+                        f"({w.iterations_per_call})")
+        if cfg.devices > 1:
+            errs.append(f"learner=wm runs on one device (devices={cfg.devices})")
     values = {"env.physics_impl": cfg.env.physics_impl, "env.warp_graph_mode": cfg.env.warp_graph_mode,
+              "learner": cfg.learner, "wm.optimizer": w.optimizer,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
                                                       "transition_coef_on")}}
@@ -519,6 +594,8 @@ def _parse(cur, raw, full):
             return int(raw)
         if isinstance(cur, float):
             return float(raw)
+        if isinstance(cur, tuple) and cur and all(isinstance(v, int) for v in cur):  # layer widths: any length
+            return tuple(int(v) for v in raw.strip("()[]").split(",") if v.strip())
         if isinstance(cur, tuple):
             vals = tuple(float(v) for v in raw.strip("()").split(","))
             if len(vals) != len(cur):

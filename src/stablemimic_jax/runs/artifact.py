@@ -64,8 +64,9 @@ PART_LIMIT = 16 * 2**20          # bytes per part file
 ARTIFACT_RESET_SALT = 0x5E5E7     # fold_in salt of the env re-reset seed
 _PART_SLACK = 64 * 1024           # zip directory + end record of one npz
 _ENTRY_SLACK = 1024               # .npy header + zip entry headers of one array
-# Fields of the TrainingState left out of the artifact (re-created on load).
-ARTIFACT_SKIP = ("env_state",)
+# Fields of the TrainingState left out of the artifact (re-created on load): the env states and
+# the world-model learner's replay buffer (a resume re-collects it; ~GBs at 4096 envs).
+ARTIFACT_SKIP = ("env_state", "buffer")
 
 
 # ====================================================================== file helpers
@@ -113,7 +114,7 @@ def find_artifact(path: str | os.PathLike) -> Path | None:
 
 
 def _state_without_env(ts):
-    return ts.replace(**{k: None for k in ARTIFACT_SKIP})
+    return ts.replace(**{k: None for k in ARTIFACT_SKIP if hasattr(ts, k)})
 
 
 def _dtype_name(dt) -> str:

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 from stablemimic_jax.learning.state import all_finite
 
 # Fields whose float leaves must be finite before anything is saved.
-FINITE_FIELDS = ("params", "opt_state", "normalizer", "sampler", "lr")
+# (the world-model learner's state adds the online actor, the model and its statistics)
+FINITE_FIELDS = ("params", "opt_state", "normalizer", "sampler", "lr", "actor", "model", "model_stats")
 
 
 class NonFiniteStateError(ValueError):

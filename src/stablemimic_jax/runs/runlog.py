@@ -132,8 +132,13 @@ def progress_line(iteration: int, total: int, m: dict[str, float]) -> str:
     if "gate/motion_weight_tracking" in m:
         parts.append("gate w_motion trk {:.2f} rec {:.2f} trn {:.2f}".format(
             *(g(f"gate/motion_weight_{n}") for n in REGIME_NAMES)))
-    parts.append(f"kl {g('ppo/approx_kl'):.4f} (last {g('ppo/approx_kl_last'):.4f}) "
-                 f"lr {g('ppo/lr_mean'):.1e} (max {g('ppo/lr_max'):.1e}) std {g('ppo/std'):.2f}")
+    if "wm/imagined_return" in m:  # the world-model learner
+        parts.append(f"trk_ret {g('episode/normalized_tracking_return'):.2f} | model {g('loss/model'):.3f} "
+                     f"(step 1 {g('wm/model_loss_step_1'):.3f}) | imagined ret {g('wm/imagined_return'):+.3f} "
+                     f"surv {g('wm/imagined_survival'):.2f} | critic {g('loss/critic'):.3f}")
+    else:
+        parts.append(f"kl {g('ppo/approx_kl'):.4f} (last {g('ppo/approx_kl_last'):.4f}) "
+                     f"lr {g('ppo/lr_mean'):.1e} (max {g('ppo/lr_max'):.1e}) std {g('ppo/std'):.2f}")
     if m.get("counts/physics_overflow", 0) > 0:  # MuJoCo Warp budget hit: state was dropped
         parts.append(f"PHYSICS OVERFLOW in {g('counts/physics_overflow'):.0f} env steps "
                      "(raise env.warp_contacts_per_env / env.warp_njmax)")

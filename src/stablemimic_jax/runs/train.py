@@ -1,6 +1,8 @@
 """The host loop of a StableMimic PPO run: ``train(cfg, out_dir, resume=None)``.
 
-The learner (state, rollout, update) is ``stablemimic_jax.learning.ppo.Trainer``; the config
+The learner (state, rollout, update) is ``stablemimic_jax.learning.ppo.Trainer``, or with
+``learner="wm"`` the world-model learner ``stablemimic_jax.learning.wm.WMTrainer`` (the same
+interface; one host call may run ``wm.iterations_per_call`` iterations); the config
 ``stablemimic_jax.config``; the files ``stablemimic_jax.runs.checkpoint`` and
 ``stablemimic_jax.runs.artifact``; the log ``stablemimic_jax.runs.runlog``; signals and the non-finite
 guard ``stablemimic_jax.runs.runctl``.
@@ -58,6 +60,7 @@ from stablemimic_jax.runs.runctl import (
 )
 from stablemimic_jax.runs.runlog import RunLogger
 from stablemimic_jax.learning.ppo import Trainer, TrainingState
+from stablemimic_jax.learning.wm import make_trainer
 
 
 class ResumeError(ValueError):
@@ -128,7 +131,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: str | os.PathLik
     """
     stream = stream or sys.stdout
     validate_config(cfg)
-    trainer = trainer or Trainer(cfg)
+    trainer = trainer or make_trainer(cfg)
     with StopSignals() as stop:  # from here on (restore / init compile included)
         return _train(cfg, Path(out_dir), resume, trainer, tensorboard, stream, max_minutes, stop,
                       artifact_minutes)
@@ -149,6 +152,7 @@ class _Run:
     ran: int = 0                      # iterations run by this call
     artifact_t: float = 0.0           # the artifact clock: last artifact written (or the loop's start)
     run_id: str | None = None         # the run's id (checkpoint.new_run_id; a resume keeps it)
+    prev_it: int = 0                  # the state's iteration before the last host call
 
 
 class _Step(NamedTuple):
@@ -182,12 +186,12 @@ def _train(cfg: TrainConfig, run_dir: Path, resume, trainer: Trainer, tensorboar
             step = _guard(run, ts, metrics, guard)
             host_m = None
             # a skipped iteration's row is always written (with its guard flag): no gap in metrics.csv
-            if (step.progressed and (step.new_it % cfg.log_every == 0 or step.new_it == cfg.iterations)) or \
+            if (step.progressed and (_crossed(run.it, step.new_it, cfg.log_every) or step.new_it == cfg.iterations)) or \
                     (step.skipped and (step.progressed or step.stop_now)):
                 host_m = _log(run, logger, ts, metrics, times, guard, step.row_it)
             if step.stop_now:
                 _stop_nonfinite(run, ts, guard, step, host_m)
-            run.it = step.new_it
+            run.prev_it, run.it = run.it, step.new_it
             if _save_or_stop(run, ts, step.progressed, max_minutes, stop, artifact_minutes):
                 break
     finally:
@@ -251,9 +255,34 @@ def _refuse_stop_before_first(run: _Run, stop: StopSignals) -> None:
         raise Interrupted(stop.signum, run.it, None, msg)
 
 
+def _crossed(before: int, after: int, every: int) -> bool:
+    """A multiple of ``every`` lies in (before, after]: one host call may run several iterations."""
+    return bool(every) and after // every > before // every
+
+
+def steps_per_call(cfg: TrainConfig) -> int:
+    """Env steps one host call of the learner collects."""
+    if cfg.learner == "wm":
+        return cfg.ppo.num_envs * cfg.wm.collect_steps * cfg.wm.iterations_per_call
+    return cfg.ppo.num_envs * cfg.ppo.rollout_steps
+
+
 def _iterate(run: _Run, ts):
-    """One rollout and one update, each timed apart (first-call compile time left out)."""
+    """One rollout and one update, each timed apart (first-call compile time left out); a learner
+    that runs several iterations per host call (``iterations_per_call`` > 1) runs its fused
+    ``train_step`` (the time is then all counted as update)."""
     trainer = run.trainer
+    if getattr(trainer, "iterations_per_call", 1) > 1:
+        first = trainer.train_step._exe is None
+        ta = time.perf_counter()
+        ts, metrics = trainer.train_step(ts)
+        jax.block_until_ready(metrics)
+        run.ran += 1
+        t = time.perf_counter() - ta - (trainer.compile_s.get("train_step", 0.0) if first else 0.0)
+        if first:
+            print(f"compiled train_step ({trainer.iterations_per_call} iterations per call) in "
+                  f"{trainer.compile_s.get('train_step', 0):.1f}s", file=run.stream, flush=True)
+        return ts, metrics, (0.0, t)
     first_roll, first_upd = trainer.rollout._exe is None, trainer.update._exe is None
     ta = time.perf_counter()
     ts, traj = trainer.rollout(ts)
@@ -299,7 +328,7 @@ def _log(run: _Run, logger: RunLogger, ts, metrics, times, guard: NonfiniteGuard
     m["time/update_s"] = t_upd
     m["time/iteration_s"] = t_roll + t_upd
     m["time/compile_s"] = sum(run.trainer.compile_s.values())
-    m["perf/env_steps_per_s"] = cfg.ppo.num_envs * cfg.ppo.rollout_steps / max(t_roll + t_upd, 1e-9)
+    m["perf/env_steps_per_s"] = steps_per_call(cfg) / max(t_roll + t_upd, 1e-9)
     m["perf/env_steps_per_s_per_device"] = m["perf/env_steps_per_s"] / cfg.devices
     logger.log(row_it, env_steps_of(ts), m)
     return host_m
@@ -328,7 +357,7 @@ def _save_or_stop(run: _Run, ts, progressed: bool, max_minutes: float | None, st
     cfg, it, stream = run.cfg, run.it, run.stream
     out_of_time = max_minutes is not None and time.perf_counter() - run.t0 > 60.0 * max_minutes
     stopping = stop.signum is not None
-    due = progressed and ((cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or it == cfg.iterations)
+    due = progressed and (_crossed(run.prev_it, it, cfg.checkpoint_every) or it == cfg.iterations)
     if (due or out_of_time or stopping) and run.saved_it != it:
         path = save_checkpoint(run.run_dir, ts, cfg, keep=cfg.keep_checkpoints, run_id=run.run_id)
         art = save_artifact(run.run_dir, ts, cfg, run_id=run.run_id)

@@ -1,0 +1,252 @@
+"""The world-model learner (`learning/wm.py`): the analytic reward against the env's, the model on a
+known system, backpropagation through time, the gate losses against PPO's, and an exact resume.
+
+One tiny ``--learner wm`` trainer (embedded default motions, 8 envs) is compiled once for the
+module; every test that runs the learner shares it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from stablemimic_jax import config as Cfg
+from stablemimic_jax.envs import rewards as R
+from stablemimic_jax.learning import networks as N
+from stablemimic_jax.learning import wm as W
+from stablemimic_jax.learning.losses import PPOBatch, gate_losses, ppo_loss
+
+TINY_WM = ["learner=wm", "ppo.num_envs=8", "wm.collect_steps=2", "wm.buffer_size=256", "wm.min_fill=4",
+           "wm.model_window=3", "wm.model_fits=2", "wm.model_batch=16", "wm.model_hidden=64,64",
+           "wm.horizon=4", "wm.policy_batch=8", "wm.critic_fits=2"]
+# the terms a kinematic (predicted) state gives; self_collision and power need the physics step
+MODELLED = ("tracking", "recovery", "transition", "action_rate", "joint_limit", "recovery_success")
+
+
+@pytest.fixture(scope="module")
+def wm_tiny():
+    cfg = Cfg.make_config("moe", "smoke", TINY_WM, iterations=4, clip_frames=300, checkpoint_every=2)
+    return cfg, W.WMTrainer(cfg)
+
+
+def test_config_checks_the_world_model_numbers():
+    with pytest.raises(ValueError, match="wm.buffer_size"):
+        Cfg.make_config("moe", "smoke", ["learner=wm", "wm.buffer_size=64"])
+    with pytest.raises(ValueError, match="iterations_per_call"):
+        Cfg.make_config("moe", "smoke", ["learner=wm", "wm.iterations_per_call=2"], iterations=3)
+    with pytest.raises(ValueError, match="learner must be one of"):
+        Cfg.make_config("moe", "smoke", ["learner=dreamer"])
+    with pytest.raises(ValueError, match="wm.optimizer"):
+        Cfg.make_config("moe", "smoke", ["learner=wm", "wm.optimizer=sgd"])
+    cfg = Cfg.make_config("mlp", "smoke", TINY_WM)
+    assert Cfg.config_from_dict(Cfg.config_to_dict(cfg)) == cfg
+    old = Cfg.config_to_dict(Cfg.make_config("moe", "smoke"))
+    del old["learner"], old["wm"]  # a config.json from before the world-model learner
+    assert Cfg.config_from_dict(old).learner == "ppo"
+
+
+# ---------------------------------------------------------------------------------------------
+def test_analytic_reward_equals_the_env_reward_per_term(wm_tiny):
+    """`G1Env.successor` on the kinematics of the real successor (qpos, qvel) gives the env's own
+    per-term reward; its gradient w.r.t. the action through the world model is finite, non-zero."""
+    cfg, tr = wm_tiny
+    env = tr.env
+    ts = tr.init(warmup=False)
+    state = ts.env_state
+    B = cfg.ppo.num_envs
+    key = jax.random.PRNGKey(3)
+    action = 0.3 * jax.random.normal(key, (B, env.num_joints))
+    # several steps so that regimes, timers and last actions are not all at their reset values
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None)))
+    for _ in range(3):
+        state = step(state, action, ts.sampler)
+    nxt = step(state, action, ts.sampler)
+    live = np.flatnonzero(np.asarray(nxt.done) == 0)
+    assert len(live) >= B // 2
+
+    def analytic(s, qpos, qvel, a, k):
+        data = tr.kinematic_data(s.rand, qpos, qvel)
+        _, info, reward, _ = env.successor(s, data, jnp.clip(a, -cfg.env.action_clip, cfg.env.action_clip),
+                                           s.push_countdown, k, contact_terms=False)
+        return info["reward_terms"]
+
+    got = jax.jit(jax.vmap(analytic))(state, nxt.data.qpos, nxt.data.qvel, action, jax.random.split(key, B))
+    for term in MODELLED:
+        np.testing.assert_allclose(np.asarray(got[term])[live], np.asarray(nxt.info["reward_terms"][term])[live],
+                                   atol=1e-5, err_msg=term)
+    for term in set(R.TERM_NAMES) - set(MODELLED):
+        assert np.all(np.asarray(got[term]) == 0.0), term
+    # the kernel terms must have carried information (not all zero)
+    assert float(jnp.sum(jnp.abs(got["tracking"]) + jnp.abs(got["recovery"]))) > 0.0
+
+    # d reward / d action through a (non-trivial) world model and the forward kinematics
+    model = ts.model
+    model = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.PRNGKey(1), x.shape), model)
+    one = jax.tree.map(lambda x: x[live[0]], state)
+
+    def kernel_reward(a):
+        qpos, qvel = tr.predict(model, ts.model_stats, one.data.qpos, one.data.qvel, a, tr._context(one.rand))
+        terms = analytic(one, qpos, qvel, a, key)
+        return terms["tracking"] + terms["recovery"] + terms["transition"]  # no direct action term
+
+    g = jax.grad(kernel_reward)(action[live[0]])
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+def test_world_model_fits_a_known_linear_system(wm_tiny):
+    """Windows generated by a known linear velocity rule (increment = A [qvel; action]): the
+    multi-step open-loop loss falls by 10x, at the first and at the last window step."""
+    cfg, tr = wm_tiny
+    nq, nv, nj = tr.nq, tr.nv, tr.nj
+    Wn, n = 3, 64
+    rng = np.random.default_rng(0)
+    A = jnp.asarray(0.05 * rng.standard_normal((nv, nv + nj)), jnp.float32)
+    q0 = np.zeros((n, nq), np.float32)
+    q0[:, 2] = 0.75
+    q0[:, 3] = 1.0
+    q0[:, 7:] = 0.1 * rng.standard_normal((n, nj))
+    qpos, qvel = [jnp.asarray(q0)], [jnp.asarray(0.3 * rng.standard_normal((n, nv)), jnp.float32)]
+    actions = jnp.asarray(0.5 * rng.standard_normal((Wn, n, nj)), jnp.float32)
+    for k in range(Wn):
+        inc = jnp.concatenate([qvel[-1], actions[k]], -1) @ A.T
+        qp, qv = W.integrate(qpos[-1], qvel[-1], inc, tr.env.dt)
+        qpos.append(qp)
+        qvel.append(qv)
+    qpos, qvel = jnp.stack(qpos), jnp.stack(qvel)
+    ctx = jnp.zeros((n, tr.context_dim))
+    win = W.ModelWindow(qpos=qpos, qvel=qvel, action=actions, done=jnp.zeros((Wn, n)), context=ctx)
+    st = N.running_statistics
+    upd = lambda s, x: st.update(s, x.reshape(-1, x.shape[-1]), pmap_axis_name=None)
+    stats = dict(
+        features=upd(W._stats(tr.feature_dim), W.model_features(qpos[:-1], qvel[:-1], actions,
+                                                                jnp.broadcast_to(ctx, (Wn, n, tr.context_dim)))),
+        increment=upd(W._stats(nv), W.velocity_increment(qpos[:-1], qvel[:-1], qvel[1:])),
+        change=upd(W._stats(tr.change_dim), W.state_change(qpos[:-1], qvel[:-1], qpos[1:], qvel[1:])))
+    params = tr.model_net.init(jax.random.PRNGKey(0), jnp.zeros((1, tr.feature_dim)))["params"]
+    opt = optax.adam(3e-3)
+
+    @jax.jit
+    def fit(params, opt_state):
+        (loss, per_step), g = jax.value_and_grad(tr.model_loss, has_aux=True)(params, stats, win)
+        u, opt_state = opt.update(g, opt_state, params)
+        return optax.apply_updates(params, u), opt_state, loss, per_step
+
+    opt_state = opt.init(params)
+    params, opt_state, loss0, per0 = fit(params, opt_state)
+    for _ in range(300):
+        params, opt_state, loss, per = fit(params, opt_state)
+    assert np.isfinite(float(loss))
+    assert float(loss) < 0.1 * float(loss0), (float(loss0), float(loss))
+    assert float(per[0]) < 0.1 * float(per0[0]) and float(per[-1]) < 0.1 * float(per0[-1])
+    # the multi-step error grows along the window before training (open loop)
+    assert float(per0[-1]) > float(per0[0])
+
+
+def test_bptt_reduces_the_imagined_loss_on_a_toy_problem():
+    """A policy trained by backpropagation through `integrate` (a free body with one joint driven
+    by its action, soft survival weights as the learner's): the imagined loss falls 3x."""
+    H, dt, target = 50, 0.02, 0.8
+    policy = N.MLP((32,), 1)
+    params = policy.init(jax.random.PRNGKey(0), jnp.zeros((1, 2)))["params"]
+
+    def imagined_loss(params):
+        qpos = jnp.zeros((16, 8)).at[:, 3].set(1.0).at[:, 7].set(jnp.linspace(-0.5, 0.5, 16))
+        qvel = jnp.zeros((16, 7))
+
+        def body(carry, _):
+            qpos, qvel, weight = carry
+            a = policy.apply({"params": params}, jnp.stack([qpos[:, 7] - target, qvel[:, 6]], -1))
+            inc = jnp.zeros((16, 7)).at[:, 6].set(40.0 * a[:, 0] * dt)
+            qpos, qvel = W.integrate(qpos, qvel, inc, dt)
+            err = jnp.square(qpos[:, 7] - target)
+            weight = weight * jax.nn.sigmoid((2.0 - err) / 0.1)  # soft survival
+            return (qpos, qvel, weight), weight * err + (1.0 - weight)
+
+        _, costs = jax.lax.scan(body, (qpos, qvel, jnp.ones(16)), None, length=H)
+        return jnp.mean(costs)
+
+    opt = optax.adam(3e-2)
+    opt_state = opt.init(params)
+    step = jax.jit(lambda p, o: (lambda l, g: (l, *opt.update(g, o, p)))(*jax.value_and_grad(imagined_loss)(p)))
+    first = None
+    for _ in range(150):
+        loss, upd, opt_state = step(params, opt_state)
+        params = optax.apply_updates(params, upd)
+        first = float(loss) if first is None else first
+    assert float(imagined_loss(params)) < first / 3.0, (first, float(imagined_loss(params)))
+
+
+# ---------------------------------------------------------------------------------------------
+def test_gate_losses_equal_ppos_on_the_same_batch():
+    cfg = Cfg.make_config("moe", "smoke")
+    lc = cfg.ppo.loss_config()
+    nets = N.make_networks("moe", init_std=0.5)
+    params = nets.init(jax.random.PRNGKey(0))
+    norm = N.init_normalizer_params()
+    T, B = 6, 4
+    ks = jax.random.split(jax.random.PRNGKey(1), 4)
+    regime = jax.random.randint(ks[0], (T, B), 0, 3)
+    is_tr = (regime == 2).astype(jnp.float32)
+    y = jnp.stack([1.0 - (regime > 0), (regime > 0) * 1.0], -1).astype(jnp.float32)
+    obs = jax.random.normal(ks[1], (T, B, nets.layout.actor_size))
+    batch = PPOBatch(actor_obs=obs, critic_obs=jax.random.normal(ks[2], (T, B, nets.layout.critic_size)),
+                     actions=jax.random.normal(ks[3], (T, B, 29)), log_prob=jnp.zeros((T, B)),
+                     mean=jnp.zeros((T, B, 29)), log_std=jnp.full((T, B, 1), -0.7), advantages=jnp.ones((T, B)),
+                     value_targets=jnp.zeros((T, B)), values=jnp.zeros((T, B)), gate_target=y, regime=regime,
+                     dones=(regime == 1).astype(jnp.float32), is_transition=is_tr)
+    _, m = ppo_loss(params, nets, norm, batch, lc)
+    _, _, aux = nets.actor_apply(params, N.normalize(obs, norm["actor"], lc.obs_clip))
+    total, g = gate_losses(aux, y, regime, batch.dones, is_tr, lc)
+    for k in ("gate_ce", "gate_consistency", "expert_alignment"):
+        np.testing.assert_allclose(float(g[k]), float(m[k]), rtol=1e-6, err_msg=k)
+    assert float(g["gate_ce"]) > 0.0
+    want = lc.gate_ce_coef * m["gate_ce"] + lc.consistency_coef * m["gate_consistency"] + \
+        lc.alignment_coef * m["expert_alignment"]
+    np.testing.assert_allclose(float(total), float(want), rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
+    """``--learner wm`` through the common host loop: 4 iterations straight equal 2 + a resume of
+    2 from the checkpoint, leaf by leaf (the buffer included); the metrics hold the model loss per
+    window step and imagined return; the artifact resumes (buffer re-collected) and the run
+    exports to ONNX unchanged."""
+    from stablemimic_jax.runs.artifact import restore_artifact
+    from stablemimic_jax.runs.train import train
+    import io
+    import csv
+
+    cfg, tr = wm_tiny
+    a = train(cfg, tmp_path / "a", trainer=tr, tensorboard=False, stream=io.StringIO())
+    half = Cfg.apply_overrides(cfg, ["iterations=2"])
+    train(half, tmp_path / "b", trainer=tr, tensorboard=False, stream=io.StringIO())
+    b = train(cfg, tmp_path / "b", resume=tmp_path / "b", trainer=tr, tensorboard=False, stream=io.StringIO())
+    for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree.leaves(b)):
+        assert np.array_equal(np.asarray(x), np.asarray(y)), jax.tree_util.keystr(path)
+    assert int(a.iteration) == 4 and int(a.buffer.count) == min(tr.slots, 2 * (4 + 1))
+
+    rows = list(csv.DictReader(open(tmp_path / "a" / "metrics.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+    last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None)}
+    for k in ("loss/model", "loss/policy", "loss/critic", "wm/imagined_return", "wm/imagined_survival",
+              "wm/model_loss_step_1", "wm/model_loss_step_3", "wm/grad_norm_actor", "reward/tracking",
+              "episode/finished"):
+        assert k in last and np.isfinite(last[k]), k
+    assert last["wm/grad_norm_actor"] > 0.0 and last["wm/ready"] == 1.0
+    # the EMA actor (evaluated, exported) moved from its init, towards the online actor
+    ema, online = a.params["actor"], a.actor
+    init = tr.init(warmup=False).params["actor"]
+    d = lambda p, q: float(optax.tree.norm(jax.tree.map(lambda u, v: u - v, p, q)))
+    assert 0.0 < d(ema, init) < d(online, init)
+
+    art = restore_artifact(tmp_path / "a" / "artifact", tr)
+    assert int(art.buffer.count) == 0 and int(art.iteration) == 4
+    assert np.array_equal(np.asarray(art.model["out"]["bias"]), np.asarray(a.model["out"]["bias"]))
+
+    from experiments import export
+    assert export.main([str(tmp_path / "a"), "--out", str(tmp_path / "p.onnx")]) == 0
+    assert (tmp_path / "p.onnx").stat().st_size > 1_000_000
