@@ -5,7 +5,8 @@
     MUJOCO_GL=egl .venv/bin/python motions/make_default_motions.py --render docs/default_motions_strip.png
 
 Output: LAFAN1-G1 CSVs (30 fps, no header, 36 columns: root pos xyz, root quat x y z w, the 29
-joints in g1.JOINT_NAMES order).
+joints in g1.JOINT_NAMES order). ``stand.csv`` (the static-standing command of the ``stand``
+preset) is not keyed: ``stand_frames`` holds the default joint pose, upright, on the floor.
 
 Method: joint-space keyframes (few named joints per key, mirrored left/right where a key says
 so) interpolated with a monotone cubic (PCHIP: C1, no overshoot, so joint ranges hold); root
@@ -27,7 +28,7 @@ import mujoco
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from stablemimic_jax import g1
+from stablemimic_jax.robots import g1
 
 FPS = 30
 HERE = Path(__file__).resolve().parent
@@ -431,11 +432,31 @@ def getup_supine_keys(kin: Kin) -> list[Key]:
     ] + _rise(4.5)
 
 
+STAND_SECONDS = 25.0  # > the 20 s episode and the evaluation's 22 s recovery trial
+
+
+def stand_frames(kin: Kin, seconds: float = STAND_SECONDS) -> np.ndarray:
+    """The static-standing command: ``g1.DEFAULT_JOINT_POS`` exactly (the pose of action 0, so the
+    PD targets of a zero action are the reference), root upright at xy 0, the root height putting
+    the lowest collision-geom point on the floor; constant for ``seconds``. No flat-foot ankle
+    correction: the default pose's hip pitch + knee + ankle pitch sum to -0.006 rad, so the soles
+    are flat to ~1 mm as they are."""
+    quat = np.array([1.0, 0.0, 0.0, 0.0])
+    q = g1.DEFAULT_JOINT_POS.astype(np.float64)
+    kin.fk(np.zeros(3), quat, q)
+    z = -kin.lowest()
+    n = int(round(seconds * FPS)) + 1
+    row = np.r_[0.0, 0.0, z, quat[1], quat[2], quat[3], quat[0], q]
+    return np.tile(row, (n, 1))
+
+
 CLIPS = {
     "dance_default": dance_keys,
     "getup_prone": getup_prone_keys,
     "getup_supine": getup_supine_keys,
 }
+# Clips written frame by frame instead of from keys.
+FRAME_CLIPS = {"stand": stand_frames}
 
 
 # ----------------------------------------------------------------------------- checks / output
@@ -489,13 +510,13 @@ def slips(frames: np.ndarray, kin: Kin) -> dict[str, tuple[float, int]]:
     return worst
 
 
-def write_csv(path: Path, frames: np.ndarray) -> None:
-    np.savetxt(path, frames, delimiter=",", fmt="%.6f")
+def write_csv(path: Path, frames: np.ndarray, fmt: str = "%.6f") -> None:
+    np.savetxt(path, frames, delimiter=",", fmt=fmt)
 
 
 def render_strip(path: Path, clips: dict[str, np.ndarray], kin: Kin, n: int = 8) -> None:
-    """One row of ``n`` evenly spaced 240x320 frames per clip (``stablemimic_jax.render.qpos_strip``)."""
-    from stablemimic_jax.render import qpos_from_csv, qpos_strip
+    """One row of ``n`` evenly spaced 240x320 frames per clip (``stablemimic_jax.viz.render.qpos_strip``)."""
+    from stablemimic_jax.viz.render import qpos_from_csv, qpos_strip
 
     qpos_strip(path, [qpos_from_csv(fr) for fr in clips.values()], n=n, width=240, height=320, model=kin.m,
                distance=3.2, elevation=-12.0, azimuth=135.0, lookat_z=0.55)
@@ -523,6 +544,18 @@ def main() -> None:
                   slips(frames, kin), "(m, frame)")
         else:
             write_csv(HERE / f"{name}.csv", frames)
+            print(f"wrote motions/{name}.csv: {len(frames)} frames ({(len(frames) - 1) / FPS:.2f} s)")
+    for name, fn in FRAME_CLIPS.items():
+        if args.only and name != args.only:
+            continue
+        frames = fn(kin)
+        clips[name] = frames
+        if args.inspect:
+            kin.fk(frames[0, :3], np.r_[frames[0, 6], frames[0, 3:6]], frames[0, 7:])
+            print(f"== {name}: {len(frames)} frames, {(len(frames) - 1) / FPS:.2f} s, constant; pelvis "
+                  f"z={frames[0, 2]:.4f}, lowest geom {kin.lowest():+.4f}, planted: {sorted(kin.planted_feet())}")
+        else:
+            write_csv(HERE / f"{name}.csv", frames, fmt="%.6g")  # constant: short numbers keep the file small
             print(f"wrote motions/{name}.csv: {len(frames)} frames ({(len(frames) - 1) / FPS:.2f} s)")
     if args.render:
         render_strip(args.render, clips, kin)

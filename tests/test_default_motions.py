@@ -13,7 +13,7 @@ from stablemimic_jax.robots import g1
 MOTIONS = Path(__file__).resolve().parents[1] / "motions"
 FPS = 30
 # frames as documented in motions/README.md (duration * 30 + 1)
-CLIPS = {"dance_default": 514, "getup_prone": 232, "getup_supine": 205}
+CLIPS = {"dance_default": 514, "getup_prone": 232, "getup_supine": 205, "stand": 751}
 TOL = 0.01  # a geom within 1 cm of the floor touches it
 
 
@@ -124,3 +124,17 @@ def test_dance_stays_standing(clips):
     assert all(not k["trunk"] for k in kin)
     # at least one foot flat on the floor in every frame
     assert all(any(k["planted"].values()) for k in kin)
+
+
+def test_stand_holds_the_default_pose(clips):
+    """The static-standing command: every frame the default joint pose (the PD targets of action
+    0), root upright at xy 0, lowest geom on the floor (5 mm), both soles flat; > a 20 s episode."""
+    f, kin = clips["stand"]
+    assert (len(f) - 1) / FPS >= 21.0
+    assert np.all(f == f[0])  # constant
+    np.testing.assert_allclose(f[0, 7:], g1.DEFAULT_JOINT_POS, atol=1e-6)
+    np.testing.assert_allclose(f[0, :2], 0.0)
+    np.testing.assert_allclose(f[0, 3:7], [0.0, 0.0, 0.0, 1.0])  # x y z w: upright, heading +x
+    assert abs(kin[0]["low"]) < 0.005, kin[0]["low"]
+    assert all(kin[0]["planted"].values())
+    assert abs(f[0, 2] - g1.STAND_HEIGHT) < 0.005

@@ -13,6 +13,8 @@ ROBOTS_DIR = REPO_ROOT / "robots"
 # The embedded default clips (strings: they are stored in TrainConfig / config.json as such).
 DEFAULT_MOTIONS = (str(MOTIONS_DIR / "dance_default.csv"),)
 DEFAULT_GETUP_MOTIONS = (str(MOTIONS_DIR / "getup_prone.csv"), str(MOTIONS_DIR / "getup_supine.csv"))
+# The static-standing command (the ``stand`` preset): the default joint pose, held for 25 s.
+STAND_MOTION = str(MOTIONS_DIR / "stand.csv")
 
 
 def lafan_dir() -> Path:
