@@ -1,16 +1,18 @@
 """Train a StableMimic G1 policy with PPO in MJX.
 
-    python -m experiments.train {moe,mlp,tracking_only} [--preset smoke] [--num-envs N]
+    python -m experiments.train {moe,mlp,tracking_only,stand} [--preset smoke] [--num-envs N]
         [--iterations N] [--motions CMD_PATHS...] [--getup-motions PATHS...] [--out DIR]
         [--resume DIR] [--seed S] [--set key=value ...] [--dry-run]
 
 Presets: ``moe`` (the paper's MoE actor and gate losses), ``mlp`` (Single-MLP actor, same
 env/critic/PPO), ``tracking_only`` (BeyondMimic-style baseline: no recovery resets, MLP actor, no
-gate losses); ``--preset smoke`` shrinks any of them to a few-minute CPU run (32 envs, 3
+gate losses), ``stand`` (the paper's static-standing extension: ``moe`` with the constant standing
+pose ``motions/stand.csv`` as the command, recovery resets on); ``--preset smoke`` shrinks any of them to a few-minute CPU run (32 envs, 3
 iterations). ``--set`` takes dotted config keys, e.g. ``--set ppo.entropy_coef=0.005
 env.reset.recovery_fraction=0.3 clip_frames=500 checkpoint_every=100``.
 
-Motions default to the embedded ``motions/dance_default.csv`` (command) and
+Motions default to the embedded ``motions/dance_default.csv`` (command; ``stand``:
+``motions/stand.csv``) and
 ``motions/getup_prone.csv`` + ``motions/getup_supine.csv`` (get-up library). Output goes to
 ``--out`` (default ``runs/<preset>[-smoke]-<timestamp>``): config.json, metrics.csv, tb/,
 checkpoints/ and artifact/ (the compact resume artifact: everything but the env states, parts of
@@ -131,7 +133,7 @@ def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
                              f"({src.path}); give --iterations >= {src.iteration}")
         return cfg
     if args.method is None:
-        raise ValueError("give a method preset (moe, mlp or tracking_only) or --resume DIR")
+        raise ValueError(f"give a method preset ({', '.join(Cfg.PRESETS)}) or --resume DIR")
     if args.seed is not None:
         fields["seed"] = args.seed
     if args.motions:

@@ -111,7 +111,7 @@ def test_dry_run_parameter_counts_and_layout(capsys, no_compile):
 
 
 def test_presets():
-    moe, mlp, base = (Cfg.make_config(p) for p in Cfg.PRESETS)
+    moe, mlp, base = (Cfg.make_config(p) for p in ("moe", "mlp", "tracking_only"))
     assert (moe.actor, mlp.actor, base.actor) == ("moe", "mlp", "mlp")
     assert moe.ppo.num_envs == mlp.ppo.num_envs == base.ppo.num_envs == 4096
     assert moe.ppo == mlp.ppo and moe.env == mlp.env
@@ -129,6 +129,24 @@ def test_presets():
     assert smoke.ppo.num_envs == 32 and smoke.iterations <= 5 and smoke.ppo.rollout_steps == 24
     assert smoke.env.reset.recovery_fraction == 0.0
     assert Cfg.config_from_dict(json.loads(json.dumps(Cfg.config_to_dict(smoke)))) == smoke
+
+
+def test_stand_preset():
+    """``stand``: the moe preset (actor, gate losses, recovery resets at 0.5) with the constant
+    standing pose as the command and the embedded get-ups; --motions still replaces the command."""
+    from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, STAND_MOTION
+
+    assert "stand" in Cfg.PRESETS
+    moe, stand = Cfg.make_config("moe", "smoke"), Cfg.make_config("stand", "smoke")
+    assert (stand.preset, stand.actor, stand.motions) == ("stand", "moe", (STAND_MOTION,))
+    assert stand.getup_motions == DEFAULT_GETUP_MOTIONS and stand.env.reset.recovery_fraction == 0.5
+    assert stand.env == moe.env and stand.ppo == moe.ppo
+    assert Cfg.config_from_dict(json.loads(json.dumps(Cfg.config_to_dict(stand)))) == stand
+    Cfg.validate_config(stand)
+    build = lambda *a: cli.build_config(cli._parser().parse_args(["stand", "--preset", "smoke", *a]))  # noqa: E731
+    assert build() == stand
+    own = build("--motions", DEFAULT_GETUP_MOTIONS[0], "--set", "env.reset.recovery_fraction=0.3")
+    assert own.motions == (DEFAULT_GETUP_MOTIONS[0],) and own.env.reset.recovery_fraction == 0.3
 
 
 def test_num_envs_flag_sets_the_field():

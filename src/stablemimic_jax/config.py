@@ -14,9 +14,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS, MOTIONS_DIR, lafan_dir
+from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS, MOTIONS_DIR, STAND_MOTION, lafan_dir
 
-PRESETS = ("moe", "mlp", "tracking_only")
+PRESETS = ("moe", "mlp", "tracking_only", "stand")
 SIZES = ("full", "smoke")
 ACTORS = ("moe", "mlp")
 # The one home of every string-valued option's allowed values (validate_config and the code that
@@ -305,7 +305,8 @@ class TrainConfig:
     """One training run: preset, actor kind, motions, env, learner, loop cadence.
 
     ``preset`` is the method (``moe`` paper / ``mlp`` Single-MLP actor / ``tracking_only``
-    BeyondMimic-style baseline), ``size`` ``full`` (4096 envs) or ``smoke`` (a few-minute CPU run).
+    BeyondMimic-style baseline / ``stand`` the paper's static-standing extension: ``moe`` with the
+    constant standing pose ``motions/stand.csv`` as the command), ``size`` ``full`` (4096 envs) or ``smoke`` (a few-minute CPU run).
     ``clip_frames`` > 0 truncates every motion clip to its first frames (quick trials and tests).
     ``checkpoint_every`` 0 saves only at the end of the run (a checkpoint is always written at the
     last iteration). ``max_nonfinite``: the run stops after this many non-finite (skipped) updates
@@ -332,7 +333,11 @@ class TrainConfig:
 
 def make_config(preset: str = "moe", size: str = "full", overrides: list[str] | tuple[str, ...] = (),
                 num_envs: int | None = None, **fields: Any) -> TrainConfig:
-    """Preset config: ``moe`` | ``mlp`` | ``tracking_only``, sized ``full`` | ``smoke``.
+    """Preset config: ``moe`` | ``mlp`` | ``tracking_only`` | ``stand``, sized ``full`` | ``smoke``.
+
+    ``stand`` is ``moe`` (actor, gate losses, recovery resets) with the static-standing command
+    ``paths.STAND_MOTION`` (the default joint pose held still) instead of the dance; a
+    ``motions=`` field still replaces it.
 
     ``num_envs`` replaces the size preset's ``ppo.num_envs``, ``fields`` replace top-level
     TrainConfig fields (e.g. ``iterations=2``), then ``overrides`` (``"ppo.num_envs=8"``,
@@ -342,14 +347,17 @@ def make_config(preset: str = "moe", size: str = "full", overrides: list[str] | 
     if size not in SIZES:
         raise ValueError(f"unknown size preset {size!r}; choose one of {', '.join(SIZES)}")
     env, ppo, actor = EnvConfig(), PPOConfig(), "moe"
-    if preset == "mlp":
+    motions = DEFAULT_MOTIONS
+    if preset == "stand":
+        motions = (STAND_MOTION,)
+    elif preset == "mlp":
         actor = "mlp"
     elif preset == "tracking_only":
         actor = "mlp"
         env = dataclasses.replace(env, reset=dataclasses.replace(env.reset, recovery_fraction=0.0))
         ppo = dataclasses.replace(ppo, gate_ce_coef=0.0, consistency_coef=0.0, alignment_coef=0.0,
                                   transition_coef=0.0)
-    cfg = TrainConfig(preset=preset, size=size, actor=actor, env=env, ppo=ppo)
+    cfg = TrainConfig(preset=preset, size=size, actor=actor, motions=motions, env=env, ppo=ppo)
     if size == "smoke":
         cfg = dataclasses.replace(cfg, iterations=3, checkpoint_every=0, log_every=1,
                                   ppo=dataclasses.replace(cfg.ppo, num_envs=32))
