@@ -1,7 +1,7 @@
 """Matched plain-MuJoCo evaluation: complete-sequence tracking and the 100-push recovery protocol.
 
     python -m experiments.evaluate --policy policy.onnx|POLICY_DIR|RUN_DIR --protocol tracking|recovery|all \
-        [--motions dance | FILE_OR_DIR ...] [--out DIR] [--workers N] [--trials N] [--max-seconds S] \
+        [--motions dance | stand | FILE_OR_DIR ...] [--out DIR] [--workers N] [--trials N] [--max-seconds S] \
         [--command live|held]
 
 ``--policy``: an exported ``.onnx`` (used as it is, its clips included), a policy folder (a folder
@@ -12,8 +12,11 @@ its latest checkpoint) or a checkpoint, and ``zero`` (PD holding the default pos
 anything is written: a bad policy file (not ONNX, wrong input size, wrong output names, a graph
 that disagrees with its ``policy.json``) is one ``error:`` line on stderr and exit 2.
 ``--motions`` takes what ``motion.load_motions`` takes; ``dance`` is the LAFAN1 dance subset
-(``motion.SUBSETS``) in ``../shared/data/lafan1_g1``; default: the embedded
-``motions/dance_default.csv``. Definitions (initialization interval, push onset, fall and success
+(``motion.SUBSETS``) in ``../shared/data/lafan1_g1``, ``stand`` the embedded static-standing
+command ``motions/stand.csv``; default: the embedded ``motions/dance_default.csv``, except for a
+policy trained with the ``stand`` preset (a run folder, a checkpoint, or a policy folder with the
+run's ``config.json``), which is evaluated against ``stand`` (its own command: after the push it
+must stand still in the default pose again). Definitions (initialization interval, push onset, fall and success
 rules, the 3 s window, divergence) are in ``stablemimic_jax.evaluation.runner``'s docstring and repeated
 in ``DIR/summary.json`` and in the table captions.
 
@@ -442,7 +445,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                    help=".onnx, policy folder (one *.onnx), run dir / checkpoint, zero, random-moe, random-mlp")
     p.add_argument("--protocol", choices=("tracking", "recovery", "all"), default="all")
     p.add_argument("--motions", nargs="+", default=None,
-                   help="motion files/dirs or 'dance' (LAFAN1 dance subset); default motions/dance_default.csv")
+                   help="motion files/dirs, 'dance' (LAFAN1 dance subset) or 'stand' (motions/stand.csv, the "
+                        "static-standing command); default motions/dance_default.csv, 'stand' for a stand-preset run")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (required, except for a policy folder: default POLICY_DIR/eval)")
     p.add_argument("--workers", type=int, default=None, help="processes (default os.cpu_count())")
@@ -473,7 +477,28 @@ def _check_inputs(args: argparse.Namespace, ev):
             and args.max_seconds - ev.PUSH_ONSET_S <= ev.PUSH_DURATION_S:
         raise ValueError(f"--max-seconds must exceed the push onset {ev.PUSH_ONSET_S:g} s + the push duration "
                          f"{ev.PUSH_DURATION_S:g} s")
+    if args.motions is None and trained_preset(form, resolved) == "stand":
+        args.motions = ["stand"]
+        print("motions: a stand-preset policy, evaluated against its static-standing command (--motions stand, "
+              "motions/stand.csv); give --motions to choose others", file=sys.stderr)
     return form, resolved, info, ev.load_references(args.motions)
+
+
+def trained_preset(form: str, resolved: str) -> str | None:
+    """The ``preset`` of the run a policy comes from: a run folder's / checkpoint's saved config, or
+    the ``config.json`` beside an ``.onnx`` (a policy folder); None when there is none to read."""
+    try:
+        if form == "checkpoint":
+            from stablemimic_jax.runs.checkpoint import resume_config
+
+            return resume_config(resolved).preset
+        if form == "onnx":
+            cfg = Path(resolved).parent / "config.json"
+            if cfg.is_file():
+                return json.loads(cfg.read_text()).get("preset")
+    except (OSError, ValueError, KeyError, AttributeError):
+        return None
+    return None
 
 
 def _summary_head(args: argparse.Namespace, ev, form: str, policy_spec: str, info: dict, refs) -> dict:

@@ -77,16 +77,18 @@ def _one_error_line(capfd) -> str:
     return lines[0]
 
 
-def _write_checkpoint(run: Path, kind: str, params, norm, history: int | None = None) -> Path:
+def _write_checkpoint(run: Path, kind: str, params, norm, history: int | None = None,
+                      preset: str | None = None) -> Path:
     """A training run folder with one checkpoint in the trainer's format (orbax item of flat
     leaves + JSON sidecar with config and leaf paths), holding just the deployable leaves that
-    ``checkpoint.load_checkpoint_params`` reads; ``history``: its config's ``env.history``."""
+    ``checkpoint.load_checkpoint_params`` reads; ``history``: its config's ``env.history``;
+    ``preset``: its config's preset (default ``kind``'s)."""
     import jax
     import orbax.checkpoint as ocp
 
     from stablemimic_jax import config as Cfg
 
-    cfg = Cfg.make_config("moe" if kind == "moe" else "mlp", "smoke")
+    cfg = Cfg.make_config(preset or ("moe" if kind == "moe" else "mlp"), "smoke")
     leaves, paths = [], []
     for field, tree in (("params", params), ("normalizer", norm)):
         for kp, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
@@ -547,3 +549,49 @@ def test_unwritable_out_is_one_error_line_before_any_rollout(where, tmp_path, ca
     assert eval_cli.main(["--policy", "zero", "--out", str(out), "--protocol", "tracking", *FAST]) == 2
     line = _one_error_line(capfd)
     assert line.startswith(f"error: --out {out}: cannot write there"), line
+
+
+def test_recovery_against_the_stand_command(tmp_path):
+    """``--motions stand``: the recovery protocol on the embedded static-standing command (the
+    disturbances' dance clips fall back to it by index); no shorter-than-a-trial warning."""
+    import warnings
+
+    from stablemimic_jax.paths import STAND_MOTION
+
+    out = tmp_path / "eval"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        assert eval_cli.main(["--policy", "zero", "--out", str(out), "--protocol", "recovery", "--motions", "stand",
+                              *FAST]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["motions"] == [STAND_MOTION] and s["clips"] == ["stand"]
+    assert [t["clip"] for t in s["recovery"]["trials"]] == ["stand", "stand"]
+
+
+def test_stand_run_is_evaluated_against_its_own_command(tmp_path, capfd):
+    """A stand-preset run (or a policy folder with its config.json) defaults to ``--motions
+    stand``; other runs keep the embedded dance; an explicit --motions wins."""
+    from stablemimic_jax import config as Cfg
+    from stablemimic_jax.paths import DEFAULT_MOTIONS, STAND_MOTION
+
+    params, norm = export.random_policy("moe", 0)
+    stand_run = _write_checkpoint(tmp_path / "stand_run", "moe", params, norm, preset="stand")
+    moe_run = _write_checkpoint(tmp_path / "moe_run", "moe", params, norm)
+    folder = tmp_path / "published"
+    folder.mkdir()
+    _exported(folder, "moe")
+    (folder / "config.json").write_text(json.dumps({"run_id": "x", **Cfg.config_to_dict(Cfg.make_config("stand"))}))
+    capfd.readouterr()
+
+    def picked(policy, *extra):
+        args = eval_cli._parse(["--policy", str(policy), "--out", str(tmp_path / "o"), "--protocol", "recovery",
+                                *extra])
+        refs = eval_cli._check_inputs(args, ev)[3]
+        return ev.resolve_motion_paths(args.motions), [r.name for r in refs]
+
+    assert picked(stand_run) == ([STAND_MOTION], ["stand"])
+    assert "stand-preset policy" in capfd.readouterr().err
+    assert picked(folder) == ([STAND_MOTION], ["stand"])
+    assert picked(moe_run) == (list(DEFAULT_MOTIONS), ["dance_default"])
+    assert picked(stand_run, "--motions", DEFAULT_MOTIONS[0]) == (list(DEFAULT_MOTIONS), ["dance_default"])
+    assert eval_cli.trained_preset("builtin", "zero") is None

@@ -18,6 +18,10 @@ rollout fits the clip); the push starts ``PUSH_ONSET_S`` = 2.0 s after the start
 rollout then runs ``HORIZON_S`` = 20 s more (22 s total), never resetting policy or command.
 
 * ``command="held"``: the command frame freezes at the push onset instead of advancing.
+
+A policy of the ``stand`` preset is evaluated against its static-standing command
+(``motions/stand.csv``, ``--motions stand``; the CLI picks it for such a run by itself): the
+push lands on a still standing robot, and recovery means standing in that pose again.
 """
 
 from __future__ import annotations
@@ -120,9 +124,15 @@ class Reference:
                    f(m["body_quat_w"][:, kb]), f(m["body_lin_vel_w"][:, kb]), f(m["body_ang_vel_w"][:, kb]))
 
 
+# Embedded command clips by name (``--motions stand``): the static-standing command of the
+# ``stand`` preset.
+EMBEDDED_COMMANDS: dict[str, str] = {"stand": paths.STAND_MOTION}
+
+
 def resolve_motion_paths(motions: Sequence[str] | str | None) -> list[str]:
     """``None`` -> the embedded default dance; ``"dance"``/``"getup"`` -> that LAFAN1 subset of
-    ``../shared/data/lafan1_g1`` (or ``$STABLEMIMIC_LAFAN_DIR``); anything else is passed to
+    ``../shared/data/lafan1_g1`` (or ``$STABLEMIMIC_LAFAN_DIR``); ``"stand"`` -> the embedded
+    ``motions/stand.csv`` (``EMBEDDED_COMMANDS``); anything else is passed to
     ``motion.load_motions``."""
     from stablemimic_jax.motion import library as motion
 
@@ -135,6 +145,8 @@ def resolve_motion_paths(motions: Sequence[str] | str | None) -> list[str]:
         if item in motion.SUBSETS:
             d = paths.lafan_dir()
             out += [str(d / f"{n}.csv") for n in motion.SUBSETS[item]]
+        elif item in EMBEDDED_COMMANDS:
+            out.append(EMBEDDED_COMMANDS[item])
         else:
             out.append(str(item))
     return out
