@@ -2,14 +2,35 @@
 
 Each new MJX batch shape is a fresh compile (tens of seconds on 2 CPU cores), so every env test
 shares the one `env_batch` fixture below.
+
+One persistent JAX compilation cache serves the whole session and every subprocess it starts
+(``JAX_COMPILATION_CACHE_DIR`` is inherited): a program compiled once, in this process or in a
+subprocess `train` / evaluator / notebook kernel, loads from the cache wherever it is compiled
+again (jax's cache key strips debug info, so frozen copies of the code hit too). Its folder is a
+fresh temporary one removed at exit, unless ``$JAX_COMPILATION_CACHE_DIR`` is already set.
 """
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
 import pytest
+
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    _cache = tempfile.mkdtemp(prefix="stablemimic-test-jax-cache-")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+# only programs worth it (the env / trainer compiles take seconds to minutes; tiny jits don't)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+COMPILE_CACHE = Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 from stablemimic_jax.paths import lafan_dir  # $STABLEMIMIC_LAFAN_DIR or ../shared/data/lafan1_g1
 

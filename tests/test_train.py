@@ -645,11 +645,13 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
     assert C.nonfinite_fields(A.restore_artifact(run, tr)) == []
 
 
-@pytest.mark.slow  # the CLI in a subprocess: its own compile
+@pytest.mark.slow  # the CLI in a subprocess: its own build and trace (the compiles come from the cache)
 def test_sigint_finishes_the_iteration_saves_and_resumes(tiny, tmp_path, monkeypatch, capsys):
-    """The CLI in a subprocess (its own compile, ~3 min on 2 cores): SIGINT after iteration 1 is
-    logged -> status 130, a resumable checkpoint + artifact. The resume to the end runs the CLI
-    in-process on the session's compiled trainer (same shapes); metrics.csv ends as 1..N."""
+    """The CLI in a subprocess (it inherits the session's compilation cache, so after the tests
+    above it loads the session trainer's programs; run alone, it compiles them, ~3 min on 2 cores):
+    SIGINT after iteration 1 is logged -> status 130, a resumable checkpoint + artifact. The resume
+    to the end runs the CLI in-process on the session's compiled trainer (same shapes); metrics.csv
+    ends as 1..N."""
     cfg, tr = tiny
     n = 40
     run = tmp_path / "run"
@@ -742,13 +744,21 @@ def test_artifact_clock_writes_between_checkpoints(tiny, tmp_path, capsys):
     assert "artifact at iteration" not in capsys.readouterr().out
 
 
-def test_chunk_start_poll_collect_then_resume_bit_identical(tiny, tmp_path, capsys):
+def test_chunk_start_poll_collect_then_resume_bit_identical(tiny, tmp_path, capsys, monkeypatch):
     """The chunk runner: a detached `train` from frozen code, polled, collected into <= 8 files of
-    <= 16 MiB; the collected folder resumes exactly like the run's own artifact."""
+    <= 16 MiB; the collected folder resumes exactly like the run's own artifact. The chunk's
+    `<home>/jax_cache` is the session's compilation cache (conftest), so its `train` loads the
+    session trainer's programs instead of compiling them, and the test checks that it does."""
     from experiments import chunk
 
     cfg, tr = tiny
     home = tmp_path / "home"
+    # the session trainer's programs in the cache first (already compiled by the tests above)
+    tr.update(*tr.rollout(tr.init()))
+    home.mkdir()
+    (home / "jax_cache").symlink_to(os.environ["JAX_COMPILATION_CACHE_DIR"], target_is_directory=True)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")  # the chunk finds it only through its --compile-cache
+    monkeypatch.setenv("JAX_LOG_COMPILES", "1")  # jax then logs every persistent-cache hit
     run = home / "runs" / "tiny"
     args = ["moe", "--preset", "smoke", "--iterations", "2", "--out", str(run), "--no-tensorboard",
             "--set", *TINY, "clip_frames=300", "checkpoint_every=0", *_motion_args()]
@@ -763,7 +773,9 @@ def test_chunk_start_poll_collect_then_resume_bit_identical(tiny, tmp_path, caps
     assert "newest artifact: iteration 2" in out
     log = (home / "train_log.txt").read_text()
     assert "--compile-cache" in log and "saved " in log
-    assert any((home / "jax_cache").iterdir())  # the persistent compilation cache was filled
+    # the chunk's `train` loaded the rollout and the update from <home>/jax_cache
+    hits = set(re.findall(r"Persistent compilation cache hit for '([^']+)'", log))
+    assert {"jit__rollout_fn", "jit__update_fn"} <= hits, sorted(hits)
 
     dest = tmp_path / "collected"
     files = chunk.collect(home, dest)
