@@ -91,3 +91,15 @@ class EnvBatch:
 @pytest.fixture(scope="session")
 def env_batch(libraries) -> EnvBatch:
     return EnvBatch(libraries)
+
+
+@pytest.fixture(scope="session")
+def tiny():
+    """(config, Trainer) of the tests' tiny config (tests/tiny_config.py), shared by test_learning
+    and test_train: its init / rollout / update compile once per session."""
+    from stablemimic_jax import config as Cfg
+    from stablemimic_jax.learning import ppo as TR
+    from tiny_config import TINY, motion_fields
+
+    cfg = Cfg.make_config("moe", "smoke", TINY, iterations=1, clip_frames=300, checkpoint_every=0, **motion_fields())
+    return cfg, TR.Trainer(cfg)

@@ -216,11 +216,9 @@ def test_transition_samples_weigh_more_in_gate_ce():
 
 # ------------------------------------------------------------------------------ trainer-level checks
 @pytest.fixture(scope="module")
-def small_trainer(libraries):
-    from stablemimic_jax.learning.ppo import Trainer
-    cfg = make_config("moe", "smoke", overrides=["ppo.num_envs=8", "ppo.rollout_steps=8", "ppo.minibatches=2",
-                                                 "ppo.epochs=1"])
-    tr = Trainer(cfg, *libraries)
+def small_trainer(tiny):
+    """The session's tiny trainer (conftest; test_train shares its compile) and a fresh state."""
+    _, tr = tiny
     ts = tr.init()
     return tr, ts
 
@@ -273,13 +271,14 @@ def test_metrics_log_every_term_and_cause(small_trainer):
 
 
 def test_nonfinite_update_is_skipped(small_trainer):
-    """An update that turns non-finite (here an infinite entropy weight, which validation would
-    refuse) is skipped: params stay as they were and the skip is reported."""
+    """An update that turns non-finite (here an entropy weight of 1e30, the update test_train's
+    non-finite stop compiles too, so the compilation cache serves both) is skipped: params stay as
+    they were and the skip is reported."""
     import copy
     from stablemimic_jax.learning.ppo import _Compiled
     tr, ts0 = small_trainer
     bad = copy.copy(tr)
-    bad.loss_config = dataclasses.replace(tr.loss_config, entropy_coef=float("inf"))
+    bad.loss_config = dataclasses.replace(tr.loss_config, entropy_coef=1e30)
     bad.update = _Compiled(bad._update_fn, (0,), "update")
     ts, traj = tr.rollout(jax.tree.map(jnp.copy, ts0))
     before = jax.tree.map(np.asarray, ts.params)

@@ -1,9 +1,10 @@
 """PPO training loop: CLI dry run, config errors before compile, one tiny iteration, exact resume,
 the resume artifact, non-finite guard, signals, healing checkpoints, resume truncation.
 
-One tiny config (4 envs x 4 steps, 1 epoch x 2 minibatches, clips cut to 300 frames) is compiled
-once per session (init ~30 s, rollout ~70 s, update ~7 s on a loaded 2-core CPU) and shared; the
-signal test runs the CLI in a subprocess (its own compile, cached for the resumed process).
+One tiny config (tests/tiny_config.py: 4 envs x 4 steps, 1 epoch x 2 minibatches, clips cut to
+300 frames) is compiled once per session (init ~30 s, rollout ~70 s, update ~7 s on a loaded 2-core
+CPU) and shared with test_learning (conftest's `tiny`); the signal and chunk tests run the CLI in
+a subprocess, which loads those programs from the session's compilation cache (conftest).
 """
 
 from __future__ import annotations
@@ -34,39 +35,13 @@ from stablemimic_jax.runs import artifact as A  # noqa: E402
 from stablemimic_jax.runs import checkpoint as C  # noqa: E402
 from stablemimic_jax import config as Cfg  # noqa: E402
 from stablemimic_jax.learning import networks as N  # noqa: E402
-from stablemimic_jax import paths as P  # noqa: E402
 from stablemimic_jax.envs import regimes as R  # noqa: E402
 from stablemimic_jax.runs import runctl as RC  # noqa: E402
 from stablemimic_jax.runs import runlog as RL  # noqa: E402
 from stablemimic_jax.runs import train as T  # noqa: E402
 from stablemimic_jax.learning import ppo as TR  # noqa: E402
 
-LAFAN = REPO.parent / "shared" / "data" / "lafan1_g1"
-
-
-def _motion_args() -> list[str]:
-    """The embedded defaults once they exist, else two LAFAN clips."""
-    if all(Path(p).is_file() for p in P.DEFAULT_MOTIONS + P.DEFAULT_GETUP_MOTIONS):
-        return []
-    return ["--motions", str(LAFAN / "dance1_subject1.csv"),
-            "--getup-motions", str(LAFAN / "fallAndGetUp1_subject1.csv")]
-
-
-def _motion_fields() -> dict:
-    a = _motion_args()
-    if not a:
-        return {}
-    return dict(motions=(a[1],), getup_motions=(a[3],))
-
-
-TINY = ["ppo.num_envs=4", "ppo.rollout_steps=4", "ppo.epochs=1", "ppo.minibatches=2"]
-
-
-@pytest.fixture(scope="session")
-def tiny():
-    cfg = Cfg.make_config("moe", "smoke", TINY, iterations=1, clip_frames=300, checkpoint_every=0,
-                        **_motion_fields())
-    return cfg, TR.Trainer(cfg)
+from tiny_config import LAFAN, TINY, motion_args as _motion_args  # noqa: E402  (fixture `tiny`: conftest)
 
 
 @pytest.fixture
