@@ -1,9 +1,10 @@
 """PPO training loop: CLI dry run, config errors before compile, one tiny iteration, exact resume,
 the resume artifact, non-finite guard, signals, healing checkpoints, resume truncation.
 
-One tiny config (4 envs x 4 steps, 1 epoch x 2 minibatches, clips cut to 300 frames) is compiled
-once per session (init ~30 s, rollout ~70 s, update ~7 s on a loaded 2-core CPU) and shared; the
-signal test runs the CLI in a subprocess (its own compile, cached for the resumed process).
+One tiny config (tests/tiny_config.py: 4 envs x 4 steps, 1 epoch x 2 minibatches, clips cut to
+300 frames) is compiled once per session (init ~30 s, rollout ~70 s, update ~7 s on a loaded 2-core
+CPU) and shared with test_learning (conftest's `tiny`); the signal and chunk tests run the CLI in
+a subprocess, which loads those programs from the session's compilation cache (conftest).
 """
 
 from __future__ import annotations
@@ -34,39 +35,13 @@ from stablemimic_jax.runs import artifact as A  # noqa: E402
 from stablemimic_jax.runs import checkpoint as C  # noqa: E402
 from stablemimic_jax import config as Cfg  # noqa: E402
 from stablemimic_jax.learning import networks as N  # noqa: E402
-from stablemimic_jax import paths as P  # noqa: E402
 from stablemimic_jax.envs import regimes as R  # noqa: E402
 from stablemimic_jax.runs import runctl as RC  # noqa: E402
 from stablemimic_jax.runs import runlog as RL  # noqa: E402
 from stablemimic_jax.runs import train as T  # noqa: E402
 from stablemimic_jax.learning import ppo as TR  # noqa: E402
 
-LAFAN = REPO.parent / "shared" / "data" / "lafan1_g1"
-
-
-def _motion_args() -> list[str]:
-    """The embedded defaults once they exist, else two LAFAN clips."""
-    if all(Path(p).is_file() for p in P.DEFAULT_MOTIONS + P.DEFAULT_GETUP_MOTIONS):
-        return []
-    return ["--motions", str(LAFAN / "dance1_subject1.csv"),
-            "--getup-motions", str(LAFAN / "fallAndGetUp1_subject1.csv")]
-
-
-def _motion_fields() -> dict:
-    a = _motion_args()
-    if not a:
-        return {}
-    return dict(motions=(a[1],), getup_motions=(a[3],))
-
-
-TINY = ["ppo.num_envs=4", "ppo.rollout_steps=4", "ppo.epochs=1", "ppo.minibatches=2"]
-
-
-@pytest.fixture(scope="session")
-def tiny():
-    cfg = Cfg.make_config("moe", "smoke", TINY, iterations=1, clip_frames=300, checkpoint_every=0,
-                        **_motion_fields())
-    return cfg, TR.Trainer(cfg)
+from tiny_config import LAFAN, TINY, motion_args as _motion_args  # noqa: E402  (fixture `tiny`: conftest)
 
 
 @pytest.fixture
@@ -663,11 +638,13 @@ def test_nonfinite_updates_stop_the_run(tiny, tmp_path, monkeypatch, capsys):
     assert C.nonfinite_fields(A.restore_artifact(run, tr)) == []
 
 
-@pytest.mark.slow  # the CLI in a subprocess: its own compile
+@pytest.mark.slow  # the CLI in a subprocess: its own build and trace (the compiles come from the cache)
 def test_sigint_finishes_the_iteration_saves_and_resumes(tiny, tmp_path, monkeypatch, capsys):
-    """The CLI in a subprocess (its own compile, ~3 min on 2 cores): SIGINT after iteration 1 is
-    logged -> status 130, a resumable checkpoint + artifact. The resume to the end runs the CLI
-    in-process on the session's compiled trainer (same shapes); metrics.csv ends as 1..N."""
+    """The CLI in a subprocess (it inherits the session's compilation cache, so after the tests
+    above it loads the session trainer's programs; run alone, it compiles them, ~3 min on 2 cores):
+    SIGINT after iteration 1 is logged -> status 130, a resumable checkpoint + artifact. The resume
+    to the end runs the CLI in-process on the session's compiled trainer (same shapes); metrics.csv
+    ends as 1..N."""
     cfg, tr = tiny
     n = 40
     run = tmp_path / "run"
@@ -760,13 +737,21 @@ def test_artifact_clock_writes_between_checkpoints(tiny, tmp_path, capsys):
     assert "artifact at iteration" not in capsys.readouterr().out
 
 
-def test_chunk_start_poll_collect_then_resume_bit_identical(tiny, tmp_path, capsys):
+def test_chunk_start_poll_collect_then_resume_bit_identical(tiny, tmp_path, capsys, monkeypatch):
     """The chunk runner: a detached `train` from frozen code, polled, collected into <= 8 files of
-    <= 16 MiB; the collected folder resumes exactly like the run's own artifact."""
+    <= 16 MiB; the collected folder resumes exactly like the run's own artifact. The chunk's
+    `<home>/jax_cache` is the session's compilation cache (conftest), so its `train` loads the
+    session trainer's programs instead of compiling them, and the test checks that it does."""
     from experiments import chunk
 
     cfg, tr = tiny
     home = tmp_path / "home"
+    # the session trainer's programs in the cache first (already compiled by the tests above)
+    tr.update(*tr.rollout(tr.init()))
+    home.mkdir()
+    (home / "jax_cache").symlink_to(os.environ["JAX_COMPILATION_CACHE_DIR"], target_is_directory=True)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")  # the chunk finds it only through its --compile-cache
+    monkeypatch.setenv("JAX_LOG_COMPILES", "1")  # jax then logs every persistent-cache hit
     run = home / "runs" / "tiny"
     args = ["moe", "--preset", "smoke", "--iterations", "2", "--out", str(run), "--no-tensorboard",
             "--set", *TINY, "clip_frames=300", "checkpoint_every=0", *_motion_args()]
@@ -781,7 +766,9 @@ def test_chunk_start_poll_collect_then_resume_bit_identical(tiny, tmp_path, caps
     assert "newest artifact: iteration 2" in out
     log = (home / "train_log.txt").read_text()
     assert "--compile-cache" in log and "saved " in log
-    assert any((home / "jax_cache").iterdir())  # the persistent compilation cache was filled
+    # the chunk's `train` loaded the rollout and the update from <home>/jax_cache
+    hits = set(re.findall(r"Persistent compilation cache hit for '([^']+)'", log))
+    assert {"jit__rollout_fn", "jit__update_fn"} <= hits, sorted(hits)
 
     dest = tmp_path / "collected"
     files = chunk.collect(home, dest)
