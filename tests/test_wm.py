@@ -51,49 +51,50 @@ def test_config_checks_the_world_model_numbers():
 # ---------------------------------------------------------------------------------------------
 def test_analytic_reward_equals_the_env_reward_per_term(wm_tiny):
     """`G1Env.successor` on the kinematics of the real successor (qpos, qvel) gives the env's own
-    per-term reward; its gradient w.r.t. the action through the world model is finite, non-zero."""
+    per-term reward (the trainer's collection: buffer states, applied actions, the env's
+    ``reward_terms``); its gradient w.r.t. the action through the world model and the forward
+    kinematics is finite and non-zero."""
     cfg, tr = wm_tiny
     env = tr.env
     ts = tr.init(warmup=False)
-    state = ts.env_state
-    B = cfg.ppo.num_envs
-    key = jax.random.PRNGKey(3)
-    action = 0.3 * jax.random.normal(key, (B, env.num_joints))
-    # several steps so that regimes, timers and last actions are not all at their reset values
-    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None)))
-    for _ in range(3):
-        state = step(state, action, ts.sampler)
-    nxt = step(state, action, ts.sampler)
-    live = np.flatnonzero(np.asarray(nxt.done) == 0)
-    assert len(live) >= B // 2
+    for _ in range(2):  # regimes, timers and last actions away from their reset values
+        ts, traj = tr.rollout(ts)
+    items, k = ts.buffer.items, 2  # slots 2, 3 hold this collection's states; slot 4 is not written yet
+    s0 = jax.tree.map(lambda x: x[k], items["state"])
+    nxt = jax.tree.map(lambda x: x[k + 1], items["state"])
+    action, done = items["action"][k], items["done"][k]
+    real = traj.info["reward_terms"]
+    live = np.flatnonzero(np.asarray(done) == 0)
+    assert len(live) >= cfg.ppo.num_envs // 2
+    model = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.PRNGKey(1), x.shape), ts.model)
 
-    def analytic(s, qpos, qvel, a, k):
+    def analytic(c, qpos, qvel, a, key):
+        s = tr.expand_state(c, key)
         data = tr.kinematic_data(s.rand, qpos, qvel)
-        _, info, reward, _ = env.successor(s, data, jnp.clip(a, -cfg.env.action_clip, cfg.env.action_clip),
-                                           s.push_countdown, k, contact_terms=False)
+        _, info, _, _ = env.successor(s, data, a, s.push_countdown, key, contact_terms=False)
         return info["reward_terms"]
 
-    got = jax.jit(jax.vmap(analytic))(state, nxt.data.qpos, nxt.data.qvel, action, jax.random.split(key, B))
+    def kernel_reward(a, c, key):  # through a non-trivial world model; no direct action term
+        qpos, qvel = tr.predict(model, ts.model_stats, c["qpos"], c["qvel"], a, tr._context(c["rand"]))
+        t = analytic(c, qpos, qvel, a, key)
+        return t["tracking"] + t["recovery"] + t["transition"]
+
+    @jax.jit
+    def check(s0, nxt, action):
+        keys = jax.random.split(jax.random.PRNGKey(3), action.shape[0])
+        terms = jax.vmap(analytic)(s0, nxt["qpos"], nxt["qvel"], action, keys)
+        grads = jax.vmap(jax.grad(kernel_reward))(action, s0, keys)
+        return terms, grads
+
+    got, g = check(s0, nxt, action)
     for term in MODELLED:
-        np.testing.assert_allclose(np.asarray(got[term])[live], np.asarray(nxt.info["reward_terms"][term])[live],
-                                   atol=1e-5, err_msg=term)
+        np.testing.assert_allclose(np.asarray(got[term])[live], np.asarray(real[term][0])[live], atol=1e-5,
+                                   err_msg=term)
     for term in set(R.TERM_NAMES) - set(MODELLED):
         assert np.all(np.asarray(got[term]) == 0.0), term
-    # the kernel terms must have carried information (not all zero)
-    assert float(jnp.sum(jnp.abs(got["tracking"]) + jnp.abs(got["recovery"]))) > 0.0
-
-    # d reward / d action through a (non-trivial) world model and the forward kinematics
-    model = ts.model
-    model = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.PRNGKey(1), x.shape), model)
-    one = jax.tree.map(lambda x: x[live[0]], state)
-
-    def kernel_reward(a):
-        qpos, qvel = tr.predict(model, ts.model_stats, one.data.qpos, one.data.qvel, a, tr._context(one.rand))
-        terms = analytic(one, qpos, qvel, a, key)
-        return terms["tracking"] + terms["recovery"] + terms["transition"]  # no direct action term
-
-    g = jax.grad(kernel_reward)(action[live[0]])
-    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0.0
+    assert float(jnp.sum(jnp.abs(got["tracking"]) + jnp.abs(got["recovery"]))) > 0.0  # the kernels carry signal
+    g = np.asarray(g)[live]
+    assert np.all(np.isfinite(g)) and np.all(np.linalg.norm(g, axis=-1) > 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
