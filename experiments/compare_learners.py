@@ -5,7 +5,8 @@
 Reads each run's ``metrics.csv`` and plots, against the cumulative training time of the logged
 iterations (``time/iteration_s``; compile left out) and against env steps: the normalized tracking
 return of finished tracking episodes, the tracking episode length (s), the reward per real env
-step, and recovery successes against timeouts. Curves are running means over a window of the
+step, and the share of finished recoveries that succeeded (successes / (successes + timeouts),
+summed over the window: iterations of the two learners hold different numbers of env steps). Curves are running means over a window of the
 run's rows (episodes finish rarely at 64 envs, so single rows are noisy; rows without a finished
 episode are skipped). Prints a table: minutes, env steps and the last-window means per run.
 """
@@ -22,7 +23,7 @@ from experiments.plot_training import read_metrics
 PANELS = (("episode/normalized_tracking_return", "normalized tracking return", 1.0),
           ("episode/length_tracking", "tracking episode length (s)", 0.02),
           ("rollout/reward", "reward per env step", 1.0),
-          ("term/recovery_success", "recovery successes per iteration", 1.0))
+          ("recovery/success_share", "recovery successes / (successes + timeouts)", 1.0))
 
 
 def _smooth(xs: list[float], ys: list[float], window: int) -> tuple[list[float], list[float]]:
@@ -39,13 +40,28 @@ def _series(m: dict, key: str) -> list[float]:
     return [float(v) for v in m.get(key, [])] or [math.nan] * len(m["iteration"])
 
 
+def success_share(m: dict, window: int) -> list[float]:
+    """successes / (successes + timeouts) over the last ``window`` rows (NaN with none finished)."""
+    ok, bad = _series(m, "term/recovery_success"), _series(m, "term/recovery_timeout")
+    out = []
+    for i in range(len(ok)):
+        a = sum(v for v in ok[max(0, i - window + 1): i + 1] if math.isfinite(v))
+        b = sum(v for v in bad[max(0, i - window + 1): i + 1] if math.isfinite(v))
+        out.append(a / (a + b) if a + b > 0 else math.nan)
+    return out
+
+
 def summarize(runs: list[tuple[str, dict]], window: int) -> str:
-    head = ["run", "iterations", "minutes", "env steps"] + [p[1] for p in PANELS] + ["recovery timeouts"]
+    head = ["run", "iterations", "minutes", "env steps"] + [p[1] for p in PANELS] + ["recovery timeouts / row"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for label, m in runs:
         minutes = sum(v for v in _series(m, "time/iteration_s") if math.isfinite(v)) / 60.0
         row = [label, f"{int(m['iteration'][-1])}", f"{minutes:.1f}", f"{int(m['env_steps'][-1]):,}"]
         for key, _, scale in PANELS + (("term/recovery_timeout", "", 1.0),):
+            if key == "recovery/success_share":
+                share = [y for y in success_share(m, window) if math.isfinite(y)]
+                row.append(f"{share[-1]:.3f}" if share else "-")
+                continue
             ys = [y for y in _series(m, key) if math.isfinite(y)][-window:]
             row.append(f"{scale * sum(ys) / len(ys):.3f}" if ys else "-")
         lines.append("| " + " | ".join(row) + " |")
@@ -81,9 +97,10 @@ def main(argv=None) -> int:
             t.append(acc / 60.0)
         steps = _series(m, "env_steps")
         for j, (key, name, scale) in enumerate(PANELS):
-            ys = [scale * y for y in _series(m, key)]
+            ys = success_share(m, args.window) if key == "recovery/success_share" else \
+                [scale * y for y in _series(m, key)]
             for row, xs in enumerate((t, steps)):
-                x, y = _smooth(xs, ys, args.window)
+                x, y = _smooth(xs, ys, 1 if key == "recovery/success_share" else args.window)
                 axes[row][j].plot(x, y, label=label)
                 axes[row][j].set_title(name, fontsize=9)
                 axes[row][j].set_xlabel("training minutes" if row == 0 else "env steps", fontsize=8)

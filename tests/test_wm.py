@@ -251,3 +251,32 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
     from experiments import export
     assert export.main([str(tmp_path / "a"), "--out", str(tmp_path / "p.onnx")]) == 0
     assert (tmp_path / "p.onnx").stat().st_size > 1_000_000
+
+
+def test_compare_learners_plots_two_runs_and_prints_the_table(tmp_path, capsys):
+    """`experiments/compare_learners.py` on two metrics.csv files: the figure, one table row per
+    run, the recovery success share over the window; a missing run folder is one error line."""
+    import csv
+
+    from experiments import compare_learners as CL
+
+    for name, it_s in (("a", 2.0), ("b", 0.5)):
+        d = tmp_path / name
+        d.mkdir()
+        with open(d / "metrics.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["iteration", "env_steps", "time/iteration_s", "episode/normalized_tracking_return",
+                        "episode/length_tracking", "rollout/reward", "term/recovery_success",
+                        "term/recovery_timeout"])
+            for i in range(1, 11):
+                w.writerow([i, 100 * i, it_s, 0.05 * i, 10 * i, 0.01, 1 if i % 2 else 0, 1, ])
+    assert CL.main([str(tmp_path / "a"), str(tmp_path / "b"), "--labels", "ppo", "wm", "--window", "4",
+                    "--out", str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| ppo") or line.startswith("| wm")]
+    assert len(rows) == 2 and "| 10 | 0.3 |" in rows[0] and "| 10 | 0.1 |" in rows[1]
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+    # last 4 rows: successes at i = 7, 9 -> 2 of 2 + 4 timeouts
+    assert rows[0].split("|")[-3].strip() == f"{2 / 6:.3f}"
+    assert CL.main([str(tmp_path / "nope"), "--out", str(tmp_path / "d.png")]) == 2
+    assert "error:" in capsys.readouterr().err
