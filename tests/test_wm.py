@@ -244,6 +244,8 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
     d = lambda p, q: float(optax.tree.norm(jax.tree.map(lambda u, v: u - v, p, q)))
     assert 0.0 < d(ema, init) < d(online, init)
 
+    import json
+    assert json.loads((tmp_path / "a" / "artifact" / "manifest.json").read_text())["omitted"] == ["env_state", "buffer"]
     art = restore_artifact(tmp_path / "a" / "artifact", tr)
     assert int(art.buffer.count) == 0 and int(art.iteration) == 4
     assert np.array_equal(np.asarray(art.model["out"]["bias"]), np.asarray(a.model["out"]["bias"]))

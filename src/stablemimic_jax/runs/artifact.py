@@ -181,7 +181,7 @@ def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = 
         manifest = dict(
             format=ARTIFACT_FORMAT, version=ARTIFACT_VERSION,
             iteration=int(jax.device_get(ts.iteration)), env_steps=env_steps_of(ts), time=time.time(),
-            run_id=run_id, omitted=list(ARTIFACT_SKIP),
+            run_id=run_id, omitted=[k for k in ARTIFACT_SKIP if hasattr(ts, k)],
             env_reset=("env states are not stored: on load they are re-reset with trainer.init(seed=s).env_state, "
                        f"s = randint(fold_in(rng, {ARTIFACT_RESET_SALT:#x}), 0, 2**31 - 1)"),
             part_limit=part_limit, config=config_to_dict(cfg), leaves=records, parts=part_meta)
