@@ -37,7 +37,7 @@ from stablemimic_jax.sim import physics as P
 from stablemimic_jax.sim.physics import mjx  # imported quietly (no warp notice)
 from stablemimic_jax.config import make_config
 from stablemimic_jax.paths import DEFAULT_GETUP_MOTIONS, DEFAULT_MOTIONS
-from stablemimic_jax.learning.ppo import load_libraries
+from stablemimic_jax.learning.common import load_libraries
 
 
 def _time(fn, *args):

@@ -103,3 +103,44 @@ def tiny():
 
     cfg = Cfg.make_config("moe", "smoke", TINY, iterations=1, clip_frames=300, checkpoint_every=0, **motion_fields())
     return cfg, TR.Trainer(cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parallel runs (pytest-xdist; pyproject's addopts: `-n auto --dist loadgroup`). Each worker is a
+# process with its own session fixtures, so the tests that share a compiled program run on one
+# worker: one group per module, test_learning + test_train together (the `tiny` trainer),
+# test_env + test_physics_backend together (`env_batch`). Programs compiled by one worker load
+# from the shared persistent cache above in the other. The longest groups are handed out first
+# (the order below: measured in CI, slowest first), so the two workers end close together.
+_SHARED_GROUPS = {"test_learning": "tiny_trainer", "test_train": "tiny_trainer",
+                  "test_env": "env_batch", "test_physics_backend": "env_batch"}
+_LONGEST_FIRST = ("tiny_trainer", "test_wm", "test_multidevice", "test_notebook", "env_batch", "test_stand",
+                  "test_toy_robot", "test_model")
+GB_PER_WORKER = 6  # peak resident memory of one worker (a trainer + its compiles) is about 4-5 GB
+
+
+def _group_of(item) -> str:
+    stem = Path(str(item.fspath)).stem
+    return _SHARED_GROUPS.get(stem, stem)
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """`-n auto`: one worker per core, at most as many as the memory holds (GB_PER_WORKER each),
+    at most 4 (the groups above do not balance over more)."""
+    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        return int(os.environ["PYTEST_XDIST_AUTO_NUM_WORKERS"])
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        mem_gb = 2 * GB_PER_WORKER
+    return max(1, min(cores, int(mem_gb // GB_PER_WORKER), 4))
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("dist", "no") == "no":  # a serial run keeps the file order
+        return
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group_of(item)))
+    rank = {g: i for i, g in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda it: rank.get(_group_of(it), len(rank)))  # stable: file order within a group

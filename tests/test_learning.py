@@ -275,11 +275,11 @@ def test_nonfinite_update_is_skipped(small_trainer):
     non-finite stop compiles too, so the compilation cache serves both) is skipped: params stay as
     they were and the skip is reported."""
     import copy
-    from stablemimic_jax.learning.ppo import _Compiled
+    from stablemimic_jax.learning.common import Compiled
     tr, ts0 = small_trainer
     bad = copy.copy(tr)
     bad.loss_config = dataclasses.replace(tr.loss_config, entropy_coef=1e30)
-    bad.update = _Compiled(bad._update_fn, (0,), "update")
+    bad.update = Compiled(bad._update_fn, (0,), "update")
     ts, traj = tr.rollout(jax.tree.map(jnp.copy, ts0))
     before = jax.tree.map(np.asarray, ts.params)
     ts, metrics = bad.update(ts, traj)

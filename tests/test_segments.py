@@ -305,7 +305,7 @@ def test_env_samples_recovery_frames_inside_segments_and_targets_their_end(real)
 
 def test_trainer_load_libraries_segments_getups_by_default(lafan):
     from stablemimic_jax import config as T
-    from stablemimic_jax.learning.ppo import load_libraries
+    from stablemimic_jax.learning.common import load_libraries
 
     clip = str(lafan / "fallAndGetUp1_subject1.csv")
     dance = str(REPO / "motions" / "dance_default.csv")

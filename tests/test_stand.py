@@ -44,7 +44,7 @@ def stand_env():
     """The stand preset's env (smoke size, exact resets), jitted at batch BATCH, and its first
     states. One compile for this module."""
     from stablemimic_jax.envs.env import G1Env
-    from stablemimic_jax.learning.ppo import load_libraries
+    from stablemimic_jax.learning.common import load_libraries
 
     cfg = Cfg.make_config("stand", "smoke", EXACT_RESET)
     env = G1Env(*load_libraries(cfg), cfg.env)

@@ -34,6 +34,7 @@ from experiments import train as cli  # noqa: E402
 from stablemimic_jax.runs import artifact as A  # noqa: E402
 from stablemimic_jax.runs import checkpoint as C  # noqa: E402
 from stablemimic_jax import config as Cfg  # noqa: E402
+from stablemimic_jax.learning.common import Compiled  # noqa: E402
 from stablemimic_jax.learning import networks as N  # noqa: E402
 from stablemimic_jax.envs import regimes as R  # noqa: E402
 from stablemimic_jax.runs import runctl as RC  # noqa: E402
@@ -49,7 +50,7 @@ def no_compile(monkeypatch):
     """Any attempt to compile a training function fails the test."""
     def boom(self, *a, **k):
         raise AssertionError(f"{self.name} was compiled")
-    monkeypatch.setattr(TR._Compiled, "__call__", boom)
+    monkeypatch.setattr(Compiled, "__call__", boom)
 
 
 def _host(tree):

@@ -35,10 +35,7 @@ The host loop with logging and checkpoints is ``stablemimic_jax.runs.train.train
 
 from __future__ import annotations
 
-import functools
-import time
-import warnings
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,15 +48,10 @@ from stablemimic_jax.robots import get_robot
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
 from stablemimic_jax.config import TrainConfig, check_choice, validate_config
-from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, masked_mean, ppo_loss
-from stablemimic_jax.envs.regimes import REGIME_NAMES
+from stablemimic_jax.learning.common import INFO_KEYS, Compiled, add_env_steps, load_libraries, rollout_metrics
+from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, ppo_loss
 from stablemimic_jax.robots.spec import RobotSpec
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
-
-# Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
-# to average" stays visible in metrics.csv (TensorBoard skips non-finite values).
-_mean_or_nan = functools.partial(masked_mean, empty=float("nan"))
-
 
 def _first_step_diagnostics(lm: dict) -> dict:
     """The loss terms and gradient norms of the update's first minibatch (``DIAG_PREFIX`` keys):
@@ -68,55 +60,6 @@ def _first_step_diagnostics(lm: dict) -> dict:
     keys = ("loss", "surrogate", "value", "entropy", "gate_ce", "gate_consistency", "expert_alignment",
             "grad_norm_actor", "grad_norm_critic")
     return {f"{DIAG_PREFIX}{k}": jnp.reshape(lm[k], (-1,))[0] for k in keys}
-
-
-# ====================================================================== real-env metrics
-def rollout_metrics(traj, actor: str) -> dict:
-    """Means of one rollout of the real env (either learner): episodes, why they ended, every
-    reward term per regime, regimes and gate weights. ``traj``: time-major ``rewards``, ``values``,
-    ``dones``, ``regime``, ``motion_weight``, ``gate_target`` and the ``_INFO_KEYS`` of ``info``."""
-    info = traj.info
-    done = traj.dones > 0
-    m = {
-        "rollout/reward": jnp.mean(traj.rewards),
-        "rollout/reward_task": jnp.mean(info["reward_task"]),
-        "rollout/value": jnp.mean(traj.values),
-        "episode/finished": jnp.sum(done.astype(jnp.float32)),
-        "episode/length": _mean_or_nan(info["episode_length"].astype(jnp.float32), done),
-        "episode/return": _mean_or_nan(info["episode_return"], done),
-        "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
-        "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
-        "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
-        # env steps whose substeps overflowed a MuJoCo Warp budget (always 0 under jax)
-        "counts/physics_overflow": jnp.sum((info["physics_overflow"] != 0).astype(jnp.float32)),
-    }  # recovery successes and time-outs: term/recovery_success, term/time_out below
-    # Episode length by the regime the episode started in (tracking / recovery reset).
-    for lib, name in ((0, "tracking"), (1, "recovery")):
-        m[f"episode/length_{name}"] = _mean_or_nan(info["episode_length"].astype(jnp.float32),
-                                                  done & (info["start_library"] == lib))
-    # Normalized tracking return of the episodes started on the command (1 = the command tracked
-    # perfectly for as long as the episode could last; an early fall scores low).
-    m["episode/normalized_tracking_return"] = _mean_or_nan(info["episode_tracking_return"],
-                                                           done & (info["start_library"] == 0))
-    # Why episodes ended (and recovery successes), counted over the rollout.
-    for cause, flag in info["termination"].items():
-        m[f"term/{cause}"] = jnp.sum(flag.astype(jnp.float32))
-    # Every reward term's mean per step (x dt already), overall and per regime.
-    for term, value in info["reward_terms"].items():
-        m[f"reward/{term}"] = jnp.mean(value)
-        for k, name in enumerate(REGIME_NAMES):
-            m[f"reward_{name}/{term}"] = _mean_or_nan(value, traj.regime == k)
-    for k, name in enumerate(REGIME_NAMES):
-        in_k = traj.regime == k
-        m[f"regime/frac_{name}"] = jnp.mean(in_k.astype(jnp.float32))
-        if actor == "moe":
-            m[f"gate/motion_weight_{name}"] = _mean_or_nan(traj.motion_weight, in_k)
-    if actor == "moe":
-        # By gate target instead of regime: recovered-like recovery resets carry target (1, 0),
-        # so the recovery-regime mean mixes both targets.
-        m["gate/motion_weight_target_recovery"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 1] > 0.5)
-        m["gate/motion_weight_target_motion"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 0] > 0.5)
-    return m
 
 
 # ====================================================================== state
@@ -133,11 +76,6 @@ class TrainingState:
     iteration: jax.Array      # () int32 completed iterations
     env_steps: jax.Array      # (2,) int32 [high, low] env steps = high * 2**30 + low (no int64 on jax)
     rng: jax.Array            # PRNG key (raw uint32)
-
-
-def _add_env_steps(c: jax.Array, n: int) -> jax.Array:
-    lo = c[1] + n
-    return jnp.stack([c[0] + lo // STEP_BASE, lo % STEP_BASE]).astype(jnp.int32)
 
 
 class Transition(NamedTuple):
@@ -160,12 +98,6 @@ class Transition(NamedTuple):
     motion_weight: jax.Array  # (T, B) gate weight of the motion expert (1 for the MLP actor)
     info: dict                # per-step scalars used by metrics and the sampler update
     bootstrap_value: jax.Array
-
-
-_INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
-              "episode_tracking_return",
-              "start_library", "reward_task", "reward_terms", "termination", "sampler_library", "sampler_bin",
-              "physics_overflow")
 
 
 # ====================================================================== optimizer
@@ -192,47 +124,7 @@ def make_optimizer(max_grad_norm: float, learning_rate: float, grad_clip: str = 
     return optax.inject_hyperparams(chain)(learning_rate=learning_rate)
 
 
-class _Compiled:
-    """A jitted function compiled ahead of time on its first call (compile time recorded)."""
-
-    def __init__(self, fn: Callable, donate: tuple[int, ...], name: str):
-        self.name = name
-        self._jit = jax.jit(fn, donate_argnums=donate)
-        self._exe = None
-        self.compile_s: float | None = None
-
-    def __call__(self, *args):
-        if self._exe is None:
-            t0 = time.perf_counter()
-            self._exe = self._jit.lower(*args).compile()
-            self.compile_s = time.perf_counter() - t0
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-            return self._exe(*args)
-
-
-# ====================================================================== motions / trainer
-def load_libraries(cfg: TrainConfig, robot: RobotSpec | None = None):
-    """Command and get-up MotionLibrary (the robot's key bodies only; default the config's
-    ``env.robot``). Raises MotionFormatError on bad files."""
-    from stablemimic_jax.motion.getup_segments import segment_getups
-    from stablemimic_jax.motion.library import MotionLibrary, load_motions
-    from stablemimic_jax.motion.io import MOTION_ARRAYS
-
-    robot = robot or get_robot(cfg.env.robot)
-
-    def lib(paths, segment=False):
-        motions = load_motions(list(paths))
-        if segment:  # each segment its own clip (clip_frames then truncates the segments)
-            motions, _ = segment_getups(motions, robot)
-        if cfg.clip_frames:
-            motions = [{k: (v[:cfg.clip_frames] if k in MOTION_ARRAYS else v) for k, v in m.items()}
-                       for m in motions]
-        return MotionLibrary.from_motions(motions, body_names=robot.key_bodies, robot=robot)
-
-    return lib(cfg.motions), lib(cfg.getup_motions, cfg.segment_getups)
-
-
+# ====================================================================== trainer
 class Trainer:
     """Env, networks, optimizer and the compiled rollout / update / train_step of one config."""
 
@@ -262,11 +154,11 @@ class Trainer:
         self.loss_config = p.loss_config()
         self._vreset = jax.vmap(self.env.reset, in_axes=(0, None))
         self._vstep = jax.vmap(self.env.step, in_axes=(0, 0, None, 0))
-        self._init = _Compiled(self._init_fn, (), "init")
-        self.rollout = _Compiled(self._rollout_fn, (0,), "rollout")
-        self.update = _Compiled(self._update_fn, (0,), "update")
-        self.train_step = _Compiled(self._train_step_fn, (0,), "train_step")
-        self._warm = _Compiled(self._warm_fn, (0,), "normalizer_warmup")
+        self._init = Compiled(self._init_fn, (), "init")
+        self.rollout = Compiled(self._rollout_fn, (0,), "rollout")
+        self.update = Compiled(self._update_fn, (0,), "update")
+        self.train_step = Compiled(self._train_step_fn, (0,), "train_step")
+        self._warm = Compiled(self._warm_fn, (0,), "normalizer_warmup")
 
     # ------------------------------------------------------------------ sharding
     def _shard(self, tree, axis: int):
@@ -317,7 +209,7 @@ class Trainer:
     def _warm_fn(self, ts: TrainingState, traj: "Transition") -> TrainingState:
         p = self.cfg.ppo
         return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs),
-                                  env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps)))
+                                  env_steps=add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps)))
 
     def abstract_state(self) -> TrainingState:
         """Shapes/dtypes of a TrainingState (restore target), without compiling anything."""
@@ -353,7 +245,7 @@ class Trainer:
                        rewards=nxt.reward, dones=nxt.done,
                        truncations=nxt.truncation, gate_target=info["gate_target"], regime=info["regime"],
                        is_transition=info["is_transition"], motion_weight=w,
-                       info={k: info[k] for k in _INFO_KEYS})
+                       info={k: info[k] for k in INFO_KEYS})
             return nxt, out
 
         keys = jax.random.split(k_roll, self.cfg.ppo.rollout_steps)
@@ -382,7 +274,7 @@ class Trainer:
         metrics.update(_first_step_diagnostics(lm))
         ts = ts.replace(params=params, opt_state=opt_state, normalizer=new_norm, sampler=sampler, lr=lr,
                         iteration=ts.iteration + 1,
-                        env_steps=_add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps), rng=rng)
+                        env_steps=add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps), rng=rng)
         return strong_types(ts), metrics
 
     def _advantages(self, traj: Transition) -> PPOBatch:

@@ -56,8 +56,7 @@ from stablemimic_jax.envs.regimes import TRACKING
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.losses import gate_losses, masked_mean
-from stablemimic_jax.learning.ppo import (_INFO_KEYS, _Compiled, _add_env_steps, load_libraries,
-                                          rollout_metrics)
+from stablemimic_jax.learning.common import INFO_KEYS, Compiled, add_env_steps, load_libraries, rollout_metrics
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, all_finite, strong_types
 from stablemimic_jax.robots import get_robot
 from stablemimic_jax.robots.spec import RobotSpec
@@ -260,11 +259,11 @@ class WMTrainer:
                         model=make_optimizer(w.model_lr, w.model_max_grad_norm, w.optimizer))
         self._vreset = jax.vmap(env.reset, in_axes=(0, None))
         self._vstep = jax.vmap(env.step, in_axes=(0, 0, None, 0))
-        self._init = _Compiled(self._init_fn, (), "init")
-        self.rollout = _Compiled(self._rollout_fn, (0,), "rollout")
-        self.update = _Compiled(self._update_fn, (0,), "update")
-        self.train_step = _Compiled(self._train_step_fn, (0,), "train_step")
-        self._warm = _Compiled(self._warm_fn, (0,), "normalizer_warmup")
+        self._init = Compiled(self._init_fn, (), "init")
+        self.rollout = Compiled(self._rollout_fn, (0,), "rollout")
+        self.update = Compiled(self._update_fn, (0,), "update")
+        self.train_step = Compiled(self._train_step_fn, (0,), "train_step")
+        self._warm = Compiled(self._warm_fn, (0,), "normalizer_warmup")
         self.iterations_per_call = w.iterations_per_call
 
     # ------------------------------------------------------------------ init
@@ -364,7 +363,7 @@ class WMTrainer:
             wgt = aux["gate_weights"][..., N.GATE_MOTION] if "gate_weights" in aux else jnp.ones(mean.shape[:-1])
             out = Collected(rewards=nxt.reward, values=value, dones=nxt.done, regime=info["regime"],
                             motion_weight=wgt, gate_target=info["gate_target"], obs=env_state.obs,
-                            critic_obs=env_state.critic_obs, info={k: info[k] for k in _INFO_KEYS})
+                            critic_obs=env_state.critic_obs, info={k: info[k] for k in INFO_KEYS})
             stored = dict(state=compact_state(env_state), action=action, done=nxt.done)
             return nxt, (out, stored)
 
@@ -372,7 +371,7 @@ class WMTrainer:
         env_state, (traj, stored) = jax.lax.scan(body, ts.env_state, keys)
         buf, stats = self._store(ts.buffer, ts.model_stats, stored, env_state)
         ts = ts.replace(env_state=env_state, buffer=buf, model_stats=stats, rng=rng,
-                        env_steps=_add_env_steps(ts.env_steps, cfg.ppo.num_envs * w.collect_steps))
+                        env_steps=add_env_steps(ts.env_steps, cfg.ppo.num_envs * w.collect_steps))
         return strong_types(ts), traj
 
     def _store(self, buf: Buffer, stats: dict, stored: dict, last_state):

@@ -1,0 +1,127 @@
+"""What both learners (PPO, ``learning/ppo.py``; the world-model learner, ``learning/wm.py``) share
+around the env: the motion libraries of a config, the info keys a rollout keeps, the real-env
+metrics of a rollout, the env-step counter and the ahead-of-time compiled call."""
+
+from __future__ import annotations
+
+import functools
+import time
+import warnings
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from stablemimic_jax.config import TrainConfig
+from stablemimic_jax.envs.regimes import REGIME_NAMES
+from stablemimic_jax.learning.losses import masked_mean
+from stablemimic_jax.learning.state import STEP_BASE
+from stablemimic_jax.robots import get_robot
+from stablemimic_jax.robots.spec import RobotSpec
+
+
+# ====================================================================== motions
+def load_libraries(cfg: TrainConfig, robot: RobotSpec | None = None):
+    """Command and get-up MotionLibrary (the robot's key bodies only; default the config's
+    ``env.robot``). Raises MotionFormatError on bad files."""
+    from stablemimic_jax.motion.getup_segments import segment_getups
+    from stablemimic_jax.motion.library import MotionLibrary, load_motions
+    from stablemimic_jax.motion.io import MOTION_ARRAYS
+
+    robot = robot or get_robot(cfg.env.robot)
+
+    def lib(paths, segment=False):
+        motions = load_motions(list(paths))
+        if segment:  # each segment its own clip (clip_frames then truncates the segments)
+            motions, _ = segment_getups(motions, robot)
+        if cfg.clip_frames:
+            motions = [{k: (v[:cfg.clip_frames] if k in MOTION_ARRAYS else v) for k, v in m.items()}
+                       for m in motions]
+        return MotionLibrary.from_motions(motions, body_names=robot.key_bodies, robot=robot)
+
+    return lib(cfg.motions), lib(cfg.getup_motions, cfg.segment_getups)
+
+
+# ====================================================================== rollouts
+# The env ``info`` entries a rollout keeps (the rest is dropped inside the scan).
+INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
+             "episode_tracking_return", "start_library", "reward_task", "reward_terms", "termination",
+             "sampler_library", "sampler_bin", "physics_overflow")
+
+
+# Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
+# to average" stays visible in metrics.csv (TensorBoard skips non-finite values).
+_mean_or_nan = functools.partial(masked_mean, empty=float("nan"))
+
+
+def rollout_metrics(traj, actor: str) -> dict:
+    """Means of one rollout of the real env (either learner): episodes, why they ended, every
+    reward term per regime, regimes and gate weights. ``traj``: time-major ``rewards``, ``values``,
+    ``dones``, ``regime``, ``motion_weight``, ``gate_target`` and the ``INFO_KEYS`` of ``info``."""
+    info = traj.info
+    done = traj.dones > 0
+    m = {
+        "rollout/reward": jnp.mean(traj.rewards),
+        "rollout/reward_task": jnp.mean(info["reward_task"]),
+        "rollout/value": jnp.mean(traj.values),
+        "episode/finished": jnp.sum(done.astype(jnp.float32)),
+        "episode/length": _mean_or_nan(info["episode_length"].astype(jnp.float32), done),
+        "episode/return": _mean_or_nan(info["episode_return"], done),
+        "counts/failures": jnp.sum(info["failed"].astype(jnp.float32)),
+        "counts/tracking_failures": jnp.sum(info["tracking_failed"].astype(jnp.float32)),
+        "counts/recovery_failures": jnp.sum(info["recovery_failed"].astype(jnp.float32)),
+        # env steps whose substeps overflowed a MuJoCo Warp budget (always 0 under jax)
+        "counts/physics_overflow": jnp.sum((info["physics_overflow"] != 0).astype(jnp.float32)),
+    }  # recovery successes and time-outs: term/recovery_success, term/time_out below
+    # Episode length by the regime the episode started in (tracking / recovery reset).
+    for lib, name in ((0, "tracking"), (1, "recovery")):
+        m[f"episode/length_{name}"] = _mean_or_nan(info["episode_length"].astype(jnp.float32),
+                                                  done & (info["start_library"] == lib))
+    # Normalized tracking return of the episodes started on the command (1 = the command tracked
+    # perfectly for as long as the episode could last; an early fall scores low).
+    m["episode/normalized_tracking_return"] = _mean_or_nan(info["episode_tracking_return"],
+                                                           done & (info["start_library"] == 0))
+    # Why episodes ended (and recovery successes), counted over the rollout.
+    for cause, flag in info["termination"].items():
+        m[f"term/{cause}"] = jnp.sum(flag.astype(jnp.float32))
+    # Every reward term's mean per step (x dt already), overall and per regime.
+    for term, value in info["reward_terms"].items():
+        m[f"reward/{term}"] = jnp.mean(value)
+        for k, name in enumerate(REGIME_NAMES):
+            m[f"reward_{name}/{term}"] = _mean_or_nan(value, traj.regime == k)
+    for k, name in enumerate(REGIME_NAMES):
+        in_k = traj.regime == k
+        m[f"regime/frac_{name}"] = jnp.mean(in_k.astype(jnp.float32))
+        if actor == "moe":
+            m[f"gate/motion_weight_{name}"] = _mean_or_nan(traj.motion_weight, in_k)
+    if actor == "moe":
+        # By gate target instead of regime: recovered-like recovery resets carry target (1, 0),
+        # so the recovery-regime mean mixes both targets.
+        m["gate/motion_weight_target_recovery"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 1] > 0.5)
+        m["gate/motion_weight_target_motion"] = _mean_or_nan(traj.motion_weight, traj.gate_target[..., 0] > 0.5)
+    return m
+
+
+# ====================================================================== counters and compiled calls
+def add_env_steps(c: jax.Array, n: int) -> jax.Array:
+    lo = c[1] + n
+    return jnp.stack([c[0] + lo // STEP_BASE, lo % STEP_BASE]).astype(jnp.int32)
+
+
+class Compiled:
+    """A jitted function compiled ahead of time on its first call (compile time recorded)."""
+
+    def __init__(self, fn: Callable, donate: tuple[int, ...], name: str):
+        self.name = name
+        self._jit = jax.jit(fn, donate_argnums=donate)
+        self._exe = None
+        self.compile_s: float | None = None
+
+    def __call__(self, *args):
+        if self._exe is None:
+            t0 = time.perf_counter()
+            self._exe = self._jit.lower(*args).compile()
+            self.compile_s = time.perf_counter() - t0
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+            return self._exe(*args)
