@@ -242,6 +242,27 @@ def test_random_steps_stay_finite_and_do_not_recompile(env_batch):
     assert seen & {TRACKING, RECOVERY}
 
 
+def test_a_diverged_physics_state_ends_its_episode_with_zero_reward(env_batch):
+    """`terminations.diverged`: a finite state faster than DIVERGED_SPEED (here env 0's root
+    moving at 1e5 m/s) ends its episode as ``nonfinite`` with every reward term exactly 0; the
+    other envs step as before (the shared compiled step, no new compile)."""
+    from stablemimic_jax.envs.terminations import DIVERGED_SPEED, diverged
+
+    assert not bool(diverged(jnp.zeros(36), jnp.full(35, DIVERGED_SPEED)))
+    assert bool(diverged(jnp.zeros(36), jnp.zeros(35).at[3].set(-1.01 * DIVERGED_SPEED)))
+    assert bool(diverged(jnp.zeros(36).at[9].set(jnp.nan), jnp.zeros(35)))
+    s0 = env_batch.state0
+    s = s0.replace(data=s0.data.replace(qvel=s0.data.qvel.at[0, 0].set(1e5)))
+    zero = jnp.zeros((BATCH, 29))
+    ref, out = env_batch.step(s0, zero, env_batch.sampler), env_batch.step(s, zero, env_batch.sampler)
+    term = {k: np.asarray(v) for k, v in out.info["termination"].items()}
+    assert term["nonfinite"][0] and not term["nonfinite"][1:].any()
+    assert np.asarray(out.done)[0] == 1 and float(out.reward[0]) == 0.0
+    assert all(float(v[0]) == 0.0 for v in out.info["reward_terms"].values())
+    np.testing.assert_array_equal(np.asarray(out.reward)[1:], np.asarray(ref.reward)[1:])
+    assert env_batch.step._cache_size() == 1
+
+
 # ------------------------------------------------------------------ a second robot
 @pytest.mark.slow  # its own robot, env and compile
 def test_toy_23dof_robot_spec_builds_an_env_that_steps():

@@ -442,7 +442,7 @@ class G1Env:
         ends = T.evaluate(T.TerminationContext(view=view, cmd=cmd, anchor=self.anchor_key, ee_keys=self.ee_keys),
                           cfg.regime)
         tracking_failed = in_track & jnp.any(jnp.stack(list(ends.values())))
-        nan = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
+        nan = T.diverged(data.qpos, data.qvel)  # non-finite or diverged physics: ends the episode, reward 0
         failed = tracking_failed | recovery_failed | nan
         steps = state.steps + 1
         timeout = (steps >= self.horizon) | (ref["cmd_frame"] >= ref["cmd_len"] - 1)
@@ -454,7 +454,8 @@ class G1Env:
                     steps=steps, timeout=timeout, done=done, truncation=truncation)
 
     def _rewards(self, state: State, data, action, kern: dict, reg: dict, contact_terms: bool = True):
-        """The named-term table of `rewards.py` (per-second weights x dt); zero on a non-finite state.
+        """The named-term table of `rewards.py` (per-second weights x dt); zero on a non-finite or
+        diverged state (`terminations.diverged`).
         ``contact_terms=False``: ``self_collision`` and ``power`` are 0 (a kinematic state, `successor`)."""
         zero = jnp.zeros(())
         ctx = R.RewardContext(

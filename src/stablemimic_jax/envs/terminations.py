@@ -4,8 +4,8 @@ A term is a name, an error function of the step's successor state against the li
 and the threshold its error must not pass (``env.regime.<threshold>`` in the config). A tracking
 episode ends when any term's error passes its threshold; each term's count per rollout is logged
 as ``term/<name>`` (with the regime-level ends ``recovery_timeout``, ``recovery_success``,
-``time_out``, ``nonfinite``: `TERMINATION_CAUSES`). Adding a termination is one entry in
-`termination_terms` and one threshold field in `config.RegimeConfig`.
+``time_out``, ``nonfinite``: `TERMINATION_CAUSES`; ``nonfinite`` is `diverged`). Adding a
+termination is one entry in `termination_terms` and one threshold field in `config.RegimeConfig`.
 
 BeyondMimic's three, in the tracking regime only:
   tracking_anchor_height  |z_ref - z_robot| of the anchor body                     > 0.25 m
@@ -69,6 +69,20 @@ def termination_terms(rg: RegimeConfig) -> tuple[DoneTerm, ...]:
 
 
 TRACKING_TERMS = tuple(t.name for t in termination_terms(RegimeConfig()))
+
+# A physics state that is non-finite, or whose speeds passed DIVERGED_SPEED (rad/s and m/s: far
+# beyond the G1's 20-37 rad/s joint limits and any fall), ends its episode in any regime as
+# ``nonfinite``, with every reward term zeroed. A finite but diverged state scores without bound:
+# on an H200 run one env at iteration 506 gave a mean reward of -3.6e9 per step (joint_limit of a
+# joint at ~1e7 rad) and a value loss of 5.7e24, and the tracking episodes never got back their
+# length (17.7 -> 13 steps).
+DIVERGED_SPEED = 1e3
+
+
+def diverged(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
+    """() bool: the physics state is non-finite or faster than ``DIVERGED_SPEED`` somewhere."""
+    return (~jnp.all(jnp.isfinite(qpos)) | ~jnp.all(jnp.isfinite(qvel))
+            | (jnp.max(jnp.abs(qvel)) > DIVERGED_SPEED))
 # Every way an episode ends, as counted per rollout (`term/<cause>`): the table's tracking terms,
 # then the regime-level ends decided by `G1Env._regimes`.
 TERMINATION_CAUSES = TRACKING_TERMS + ("recovery_timeout", "recovery_success", "time_out", "nonfinite")
