@@ -150,14 +150,20 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
         gpu = f"{gpu_minutes:.1f} GPU minutes in all (starts, compiles and saves included)" if gpu_minutes else ""
         motions = ", ".join(Path(m).stem for m in cfg["motions"])
         getups = ", ".join(Path(m).stem for m in cfg["getup_motions"])
+        wm = cfg.get("learner", "ppo") == "wm"
+        actor = ("MoE actor: motion expert + recovery expert + proprioceptive gate" if cfg.get("actor", "moe") == "moe"
+                 else "single-MLP actor")
+        learner = ("world-model learner (`--learner wm`: backpropagation through rollouts imagined in a learned "
+                   "model; the exported actor is the EMA of the online one)" if wm else "PPO")
+        of = "the world-model learner" if wm else "of the paper's 30,000"
         (tmp / "README.md").write_text(f"""# `{out.name}`: a StableMimic `{cfg['preset']}` policy for the Unitree G1
 
-Trained with this repo's PPO (MoE actor: motion expert + recovery expert + proprioceptive gate) in MJX
-on {cfg['ppo']['num_envs']} envs, {device}.
+Trained with this repo's {learner}; {actor}; in MJX on {cfg['ppo']['num_envs']} envs,
+{device}.
 
 | | |
 |---|---|
-| iterations | {iteration:,} (of the paper's 30,000) |
+| iterations | {iteration:,} ({of}) |
 | env steps | {env_steps:,} |
 | training time | {iter_min:.1f} min of rollout + update{('; ' + gpu) if gpu else ''} |
 | command motions | {motions} |
@@ -170,7 +176,7 @@ tracking episode length are means over the chunk's last 10 logged iterations.
 
 {_chunk_rows(chunks)}
 
-This is an early point of a 30,000-iteration run, published so that the whole pipeline can be
+This is an early point of a {'long' if wm else '30,000-iteration'} run, published so that the whole pipeline can be
 evaluated, rendered and continued without training first. Its tables are in `eval/`.
 
 Files: `policy.onnx` + `policy.json` (the deployable actor: input {layout.history} history frames x
