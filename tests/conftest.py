@@ -138,7 +138,9 @@ def pytest_xdist_auto_num_workers(config) -> int:
 
 
 def pytest_collection_modifyitems(config, items):
-    if config.getoption("dist", "no") == "no":  # a serial run keeps the file order
+    # Collection happens in the workers, where xdist has set `dist` to "no": a worker is known by
+    # its `workerinput`. A serial run (no workers) keeps the file order.
+    if not hasattr(config, "workerinput"):
         return
     for item in items:
         item.add_marker(pytest.mark.xdist_group(_group_of(item)))

@@ -270,3 +270,30 @@ def test_pytest_settings_print_the_slowest_and_hide_orbax_unraisables():
     assert "--durations=15" in ini["addopts"].split()
     assert any(m.startswith("slow:") for m in ini["markers"])
     assert any("PytestUnraisableExceptionWarning" in f and "coroutine" in f for f in ini["filterwarnings"])
+
+
+def test_xdist_workers_group_the_tests_that_share_a_compile_and_hand_out_the_longest_first():
+    """Issue 21 / the suite's time: in an xdist worker (collection runs there, with `dist` set to
+    "no" by xdist) every test gets the xdist_group of its shared compiled program, and the
+    longest groups come first; a serial run keeps the file order and adds no group."""
+    import conftest
+
+    class Item:
+        def __init__(self, path):
+            self.fspath, self.marks = path, []
+
+        def add_marker(self, mark):
+            self.marks.append(mark)
+
+    names = ["test_env.py", "test_losses.py", "test_train.py", "test_wm.py", "test_physics_backend.py",
+             "test_learning.py"]
+    items = [Item(REPO / "tests" / n) for n in names]
+    serial = list(items)
+    conftest.pytest_collection_modifyitems(type("Cfg", (), {})(), serial)
+    assert serial == items and not any(i.marks for i in items)
+    worker = type("Cfg", (), {"workerinput": {"workerid": "gw0"}})()
+    conftest.pytest_collection_modifyitems(worker, items)
+    groups = [i.marks[0].args[0] for i in items]
+    assert all(m.name == "xdist_group" for i in items for m in i.marks)
+    assert groups == ["tiny_trainer", "tiny_trainer", "test_wm", "env_batch", "env_batch", "test_losses"]
+    assert [Path(str(i.fspath)).name for i in items][:2] == ["test_train.py", "test_learning.py"]
