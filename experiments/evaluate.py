@@ -39,8 +39,10 @@ from __future__ import annotations
 
 import os
 
+from stablemimic_jax.xla_flags import add_xla_flags
+
 # One thread per worker process (set before jax / onnxruntime load; inherited by spawned workers).
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+add_xla_flags("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402

@@ -18,8 +18,18 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import jax
-import pytest
+from stablemimic_jax.xla_flags import add_xla_flags
+
+# The tests are compile-bound (MJX programs, tiny batches, a few steps each): XLA's CPU backend at
+# its lowest optimization level compiles them about a fifth faster (tests/test_wm.py's two learner
+# tests, 425 -> 335 s on 2 cores) and the few steps they run do not notice. Set before jax starts
+# its backend, and inherited by every subprocess (train, evaluate, the notebook kernel); a flag
+# already in $XLA_FLAGS is kept as given. Tests only: training and evaluation keep XLA's defaults.
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+add_xla_flags(*TEST_XLA_FLAGS)
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     _cache = tempfile.mkdtemp(prefix="stablemimic-test-jax-cache-")
@@ -32,7 +42,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 COMPILE_CACHE = Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
 
-from stablemimic_jax.paths import lafan_dir  # $STABLEMIMIC_LAFAN_DIR or ../shared/data/lafan1_g1
+from stablemimic_jax.paths import lafan_dir  # noqa: E402  $STABLEMIMIC_LAFAN_DIR or ../shared/data/lafan1_g1
 
 REPO = Path(__file__).resolve().parents[1]
 BATCH = 4

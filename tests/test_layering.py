@@ -297,3 +297,20 @@ def test_xdist_workers_group_the_tests_that_share_a_compile_and_hand_out_the_lon
     assert all(m.name == "xdist_group" for i in items for m in i.marks)
     assert groups == ["tiny_trainer", "tiny_trainer", "test_wm", "env_batch", "env_batch", "test_losses"]
     assert [Path(str(i.fspath)).name for i in items][:2] == ["test_train.py", "test_learning.py"]
+
+
+def test_xla_flags_are_merged_never_overwritten():
+    """`add_xla_flags` adds only the flags whose names are not set yet: the tests' compile flags
+    (conftest) reach every subprocess, and a flag from outside, or a test's own, wins."""
+    from conftest import TEST_XLA_FLAGS
+    from stablemimic_jax.xla_flags import add_xla_flags, merged_xla_flags
+    import os
+
+    assert merged_xla_flags(None, "--a=1") == "--a=1"
+    assert merged_xla_flags("--a=2 --b", "--a=1", "--c=3", "d=4") == "--a=2 --b --c=3 d=4"
+    env = {"XLA_FLAGS": "--xla_backend_optimization_level=2"}
+    out = add_xla_flags(*TEST_XLA_FLAGS, "--xla_force_host_platform_device_count=2", environ=env)
+    assert out.split() == ["--xla_backend_optimization_level=2", "--xla_llvm_disable_expensive_passes=true",
+                           "--xla_force_host_platform_device_count=2"] and env["XLA_FLAGS"] == out
+    have = os.environ["XLA_FLAGS"].split()
+    assert all(f in have or f.split("=")[0] in " ".join(have) for f in TEST_XLA_FLAGS)

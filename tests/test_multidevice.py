@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stablemimic_jax.xla_flags import add_xla_flags
+
 REPO = Path(__file__).resolve().parents[1]
 
 SCRIPT = r"""
@@ -54,7 +56,8 @@ def _leaves(path: Path) -> tuple[int, list[np.ndarray]]:
 
 @pytest.mark.slow  # its own interpreters: two Trainer builds and compiles
 def test_two_devices_match_one_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    add_xla_flags("--xla_force_host_platform_device_count=2", environ=env)  # keeps conftest's compile flags
     logs = {d: open(tmp_path / f"log{d}.txt", "w+") for d in (1, 2)}  # files: no pipe fills while we wait
     procs = {d: subprocess.Popen([sys.executable, "-c", SCRIPT, str(d), str(tmp_path / f"params{d}.npz")], cwd=REPO,
                                  env=env, stdout=logs[d], stderr=subprocess.STDOUT, text=True)
