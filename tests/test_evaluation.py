@@ -206,10 +206,11 @@ def _scaled_output(params, kind, factor):
     return a
 
 
-@pytest.mark.parametrize("kind", ["moe", "mlp"])
-def test_onnx_matches_jax_actor_with_clips(kind, tmp_path):
+@pytest.mark.parametrize("kind,skip", [("moe", False), ("mlp", False), ("moe", True), ("mlp", True)])
+def test_onnx_matches_jax_actor_with_clips(kind, skip, tmp_path):
     """ONNX (Clip after the normalization and after the blended mean) == the flax actor with the
-    same clips == JaxPolicy; the inputs and outputs are chosen so that both clips bind."""
+    same clips == JaxPolicy; the inputs and outputs are chosen so that both clips bind. With the
+    reference skip (``ppo.reference_skip``) the graph adds it as the actor does."""
     import json
 
     import jax
@@ -221,8 +222,11 @@ def test_onnx_matches_jax_actor_with_clips(kind, tmp_path):
 
     tau = 0.7 if kind == "moe" else 1.0
     obs_clip, action_clip = 4.0, 2.5
-    nets = N.make_networks(kind, gate_tau=tau)
+    from stablemimic_jax.robots import g1
+
+    nets = N.make_networks(kind, gate_tau=tau, reference_skip=skip, robot=g1.SPEC)
     params = _scaled_output(nets.init(jax.random.PRNGKey(7)), kind, 4000.0)  # policy heads start at gain 0.01
+    assert N.has_reference_skip(params["actor"]) == skip
     rng = np.random.default_rng(8)
     norm = N.init_normalizer_params()
     norm["actor"] = norm["actor"].replace(mean=jnp.asarray(rng.normal(size=N.ACTOR_OBS), jnp.float32),

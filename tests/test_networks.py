@@ -254,3 +254,40 @@ def test_normalizer_wrappers_use_brax_running_statistics() -> None:
     np.testing.assert_allclose(jnp.std(a, 0), 1.0, atol=1e-3)
     np.testing.assert_allclose(jnp.mean(c, 0), 0.0, atol=1e-4)
     np.testing.assert_allclose(jnp.std(c, 0), 1.0, atol=1e-3)
+
+
+@pytest.mark.parametrize("kind", ["moe", "mlp"])
+def test_reference_skip_makes_a_fresh_actor_replay_the_reference(kind):
+    """``reference_skip``: the motion expert's (the MLP's) mean is the same network's plus
+    ``(q_ref - q_default) / action_scale`` of the newest frame's command joint positions, so the
+    joint target ``q_default + action_scale * mu`` is ``q_ref`` plus the network's own term; the
+    recovery expert is untouched; the normalizer leaves those entries raw (mean 0, std 1)."""
+    from stablemimic_jax.robots import g1
+
+    with_skip = N.make_networks(kind, reference_skip=True, robot=g1.SPEC)
+    plain = N.make_networks(kind)
+    params = with_skip.init(jax.random.PRNGKey(0))
+    assert set(params["actor"]) - set(plain.init(jax.random.PRNGKey(0))["actor"]) == {"reference_skip"}
+    idx = np.asarray(N.reference_skip_indices())
+    assert idx.tolist() == list(range(3 * N.FRAME, 3 * N.FRAME + N.ACTION))  # newest frame, ref joint pos
+    assert with_skip.raw_obs_indices == tuple(idx) and plain.raw_obs_indices == ()
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(5, N.ACTOR_OBS)).astype(np.float32)
+    q_ref = g1.DEFAULT_JOINT_POS + rng.uniform(-0.5, 0.5, (5, N.ACTION)).astype(np.float32)
+    obs[:, idx] = q_ref
+    m_skip, _, aux_skip = with_skip.actor_apply(params, jnp.asarray(obs))
+    no_skip = {"actor": {k: v for k, v in params["actor"].items() if k != "reference_skip"}}
+    m_plain, _, aux_plain = plain.actor_apply(no_skip, jnp.asarray(obs))
+    expected = (q_ref - g1.DEFAULT_JOINT_POS) / g1.ACTION_SCALE
+    if kind == "moe":
+        e_skip, e_plain = np.asarray(aux_skip["expert_means"]), np.asarray(aux_plain["expert_means"])
+        np.testing.assert_allclose(e_skip[:, 0] - e_plain[:, 0], expected, rtol=1e-5, atol=1e-4)
+        np.testing.assert_array_equal(e_skip[:, 1], e_plain[:, 1])
+    else:
+        np.testing.assert_allclose(np.asarray(m_skip) - np.asarray(m_plain), expected, rtol=1e-5, atol=1e-4)
+    norm = N.update_normalizer_params(N.init_normalizer_params(), jnp.asarray(obs) * 3 + 1,
+                                      jnp.zeros((5, N.CRITIC_OBS)), with_skip.raw_obs_indices)
+    mean, std = np.asarray(norm["actor"].mean), np.asarray(norm["actor"].std)
+    assert np.all(mean[idx] == 0.0) and np.all(std[idx] == 1.0)
+    rest = np.setdiff1d(np.arange(N.ACTOR_OBS), idx)
+    assert np.all(np.abs(mean[rest] - 1.0) < 5.0) and np.all(mean[rest] != 0.0)

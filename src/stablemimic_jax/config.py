@@ -264,6 +264,9 @@ class PPOConfig:
     alignment_coef: float = 0.01
     gate_tau: float = 1.0
     init_std: float = 0.5
+    # The actor's residual on the reference (learning/networks.py): the motion expert's joint
+    # target starts at the command's joint positions. Off: the paper's actor (default pose + offset).
+    reference_skip: bool = False
     normalizer_std_eps: float = 1e-4  # added to the running variance (std >= 0.01, as rsl_rl's eps)
     normalizer_warmup: bool = True    # statistics from one rollout before the first update
     obs_clip: float = 10.0            # normalized observations clipped to +-obs_clip

@@ -184,10 +184,21 @@ def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: floa
     x = b.op("Clip", [x, b.const("obs_clip_lo", np.array(-obs_clip, np.float32)),
                       b.const("obs_clip_hi", np.array(obs_clip, np.float32))], "obs_clip", out=OBS_CLIPPED)
     outputs = [helper.make_tensor_value_info("action_mean", TensorProto.FLOAT, ["batch", layout.num_actions])]
+    def reference_skip(mu: str) -> str:  # networks.ReferenceSkip: obs[idx] * scale + offset, added
+        if not N.has_reference_skip(ap):
+            return mu
+        r = b.op("Gather", [x, b.const("skip_idx", np.asarray(N.reference_skip_indices(layout), np.int64))],
+                 "reference_obs", axis=1)
+        r = b.op("Mul", [r, b.const("skip_scale", np.asarray(ap["reference_skip"]["scale"], np.float32)[None])],
+                 "reference_scaled")
+        r = b.op("Add", [r, b.const("skip_offset", np.asarray(ap["reference_skip"]["offset"], np.float32)[None])],
+                 "reference_action")
+        return b.op("Add", [mu, r], "reference_skip")
+
     if kind == "mlp":
-        mu = b.mlp(x, ap["policy"], "policy")
+        mu = reference_skip(b.mlp(x, ap["policy"], "policy"))
     else:
-        mu_m = b.mlp(x, ap["motion_expert"], "motion_expert")
+        mu_m = reference_skip(b.mlp(x, ap["motion_expert"], "motion_expert"))
         mu_r = b.mlp(x, ap["recovery_expert"], "recovery_expert")
         g = b.op("Gather", [x, b.const("gate_idx", gate_indices(layout))], "gate_obs", axis=1)
         z = b.mlp(g, ap["gate"], "gate")
@@ -210,6 +221,7 @@ def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: floa
                               producer_name="stablemimic_jax")
     model.ir_version = IR_VERSION
     helper.set_model_props(model, {"actor_kind": kind, "gate_tau": str(gate_tau), "obs_clip": str(obs_clip),
+                                   "reference_skip": str(N.has_reference_skip(ap)).lower(),
                                    "action_clip": str(action_clip),
                                    "obs_layout": f"{layout.history} x [" + " | ".join(
                                        f"{g} {layout.group_size(g)}" + ("" if any(

@@ -80,7 +80,8 @@ class JaxPolicy:
         self.kind = kind or kind_of(ap)
         self.obs_clip, self.action_clip = float(obs_clip), float(action_clip)
         self.layout = layout
-        nets = N.make_networks(self.kind, gate_tau=gate_tau, layout=layout)
+        nets = N.make_networks(self.kind, gate_tau=gate_tau, layout=layout,
+                               reference_skip=N.has_reference_skip(ap))  # its params come with it
         mean, std = normalizer_mean_std(normalizer, layout)
         mean, std = jnp.asarray(mean), jnp.asarray(std)
         actor = {"actor": ap}

@@ -29,6 +29,16 @@ Parameter counts (exact; asserted in ``tests/test_networks.py``):
 * critic 1428 -> 512 -> 256 -> 128 -> 1 = 731,648 + 131,328 + 32,896 + 129 = 896,001, equal to the
   paper's 896,001.
 
+Reference skip (``ppo.reference_skip``, off by default: the paper's actor): the motion expert's
+mean (the MLP actor's mean) gets ``(q_ref - q_default) / action_scale`` added, with ``q_ref`` the
+command's joint positions in the newest frame, so the joint target is ``q_ref + action_scale *
+mu_net`` and a fresh actor already replays the reference pose (the SuperMimic family's residual on
+the reference, e.g. XMimic's ``pi_ref_skip``). The deployed contract is unchanged (target =
+default + action_scale * action): the skip is part of the actor (and of its ONNX graph), as a
+per-joint affine ``q_ref * scale + offset`` (params ``reference_skip/{scale, offset}``, 2 x 29,
+initialized from the robot; trained with the rest). Those 29 observation entries enter unnormalized
+(`Networks.raw_obs_indices`: the normalizer keeps mean 0, std 1 there), so the actor reads radians.
+
 Action distribution: a diagonal Gaussian with the shared std, no tanh squashing (actions are
 joint-target offsets and the environment clips nothing).
 
@@ -117,6 +127,37 @@ class MLP(nn.Module):
 POLICY_OUTPUT_SCALE = 0.01  # gain of the experts', the gate's and the MLP actor's output layers
 
 
+def reference_skip_indices(layout: ObsLayout = LAYOUT) -> tuple[int, ...]:
+    """Actor-obs indices of the command's joint positions in the newest frame (the reference skip's
+    input, left unnormalized when the skip is on)."""
+    sl = layout.frame_slice("ref_joint_pos")
+    start = (layout.history - 1) * layout.frame_size
+    return tuple(range(start + sl.start, start + sl.stop))
+
+
+class ReferenceSkip(nn.Module):
+    """``obs[index] * scale + offset``: with ``scale = 1 / action_scale`` and ``offset = -q_default
+    / action_scale`` (the robot's, ``init``), the action that makes the PD target the reference
+    joint position ``obs[index]``. Without ``init`` (an actor rebuilt to apply checkpointed params)
+    the params start at scale 1, offset 0."""
+
+    index: tuple[int, ...]
+    init: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        n = len(self.index)
+        scale0, offset0 = self.init if self.init is not None else ((1.0,) * n, (0.0,) * n)
+        scale = self.param("scale", lambda _: jnp.asarray(scale0, jnp.float32))
+        offset = self.param("offset", lambda _: jnp.asarray(offset0, jnp.float32))
+        return obs[..., np.asarray(self.index)] * scale + offset
+
+
+def has_reference_skip(actor_params: Params) -> bool:
+    """Whether checkpointed actor params carry the reference skip."""
+    return "reference_skip" in actor_params
+
+
 class MoEActor(nn.Module):
     """StableMimic mixture-of-experts actor: gate-blended motion/recovery expert means.
 
@@ -135,11 +176,16 @@ class MoEActor(nn.Module):
     gate_tau: float = 1.0
     init_std: float = 1.0
     layout: ObsLayout = LAYOUT
+    reference_skip: bool = False
+    skip_init: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
         s = POLICY_OUTPUT_SCALE
         mu_motion = MLP(self.expert_hidden, self.action_dim, s, name="motion_expert")(obs)
+        if self.reference_skip:  # the motion expert is a residual on the reference; recovery is not
+            mu_motion = mu_motion + ReferenceSkip(reference_skip_indices(self.layout), self.skip_init,
+                                                  name="reference_skip")(obs)
         mu_recovery = MLP(self.expert_hidden, self.action_dim, s, name="recovery_expert")(obs)
         logits = MLP(self.gate_hidden, 2, s, name="gate")(gate_obs_from_actor_obs(obs, self.layout)) / self.gate_tau
         weights = jax.nn.softmax(logits, axis=-1)
@@ -163,10 +209,16 @@ class MLPActor(nn.Module):
     action_dim: int = ACTION
     hidden: Sequence[int] = (1024, 512, 256)
     init_std: float = 1.0
+    layout: ObsLayout = LAYOUT
+    reference_skip: bool = False
+    skip_init: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
         mean = MLP(self.hidden, self.action_dim, POLICY_OUTPUT_SCALE, name="policy")(obs)
+        if self.reference_skip:
+            mean = mean + ReferenceSkip(reference_skip_indices(self.layout), self.skip_init,
+                                        name="reference_skip")(obs)
         log_std = self.param("log_std", nn.initializers.constant(math.log(self.init_std)), ())
         return mean, log_std, {}
 
@@ -196,17 +248,26 @@ class Networks:
     actor_apply: Callable[[Params, jax.Array], tuple[jax.Array, jax.Array, dict[str, jax.Array]]]
     critic_apply: Callable[[Params, jax.Array], jax.Array]
     layout: ObsLayout = LAYOUT
+    raw_obs_indices: tuple[int, ...] = ()  # actor-obs entries the normalizer leaves as they are
 
 
 def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.0,
-                  layout: ObsLayout = LAYOUT) -> Networks:
+                  layout: ObsLayout = LAYOUT, reference_skip: bool = False, robot: Any = None) -> Networks:
     """Build the ``"moe"`` (StableMimic) or ``"mlp"`` (Single-MLP ablation) actor and the critic
-    for an observation ``layout`` (default the G1 with a history of 4: ``G1Env.layout``)."""
+    for an observation ``layout`` (default the G1 with a history of 4: ``G1Env.layout``).
+    ``reference_skip``: the actor's residual on the reference (module docstring), initialized
+    from ``robot``'s default pose and action scale (a `RobotSpec`; None: an actor that will apply
+    checkpointed params)."""
+    skip_init = None
+    if reference_skip and robot is not None:
+        scale = np.asarray(robot.action_scale, np.float64)
+        skip_init = (tuple(float(v) for v in 1.0 / scale),
+                     tuple(float(v) for v in -np.asarray(robot.default_joint_pos, np.float64) / scale))
+    skip = dict(reference_skip=reference_skip, skip_init=skip_init, layout=layout)
     if kind == "moe":
-        actor: nn.Module = MoEActor(action_dim=layout.num_actions, gate_tau=gate_tau, init_std=init_std,
-                                    layout=layout)
+        actor: nn.Module = MoEActor(action_dim=layout.num_actions, gate_tau=gate_tau, init_std=init_std, **skip)
     elif kind == "mlp":
-        actor = MLPActor(action_dim=layout.num_actions, init_std=init_std)
+        actor = MLPActor(action_dim=layout.num_actions, init_std=init_std, **skip)
     else:
         raise ValueError(f"unknown network kind {kind!r} (expected 'moe' or 'mlp')")
     critic = Critic()
@@ -224,7 +285,8 @@ def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.
     def critic_apply(params: Params, obs: jax.Array) -> jax.Array:
         return critic.apply({"params": params["critic"]}, obs)
 
-    return Networks(kind, actor, critic, init, actor_apply, critic_apply, layout)
+    raw = reference_skip_indices(layout) if reference_skip else ()
+    return Networks(kind, actor, critic, init, actor_apply, critic_apply, layout, raw)
 
 
 def param_count(tree: Any) -> int:
@@ -305,9 +367,14 @@ def normalize(obs: jax.Array, state: running_statistics.RunningStatisticsState,
 
 
 def update_normalizer_params(normalizer_params: NormalizerParams, actor_obs: jax.Array,
-                             critic_obs: jax.Array) -> NormalizerParams:
-    """Update both running statistics with a batch (any leading dims, e.g. ``(T, B, obs)``)."""
+                             critic_obs: jax.Array, raw_actor: Sequence[int] = ()) -> NormalizerParams:
+    """Update both running statistics with a batch (any leading dims, e.g. ``(T, B, obs)``).
+    ``raw_actor``: actor-obs entries kept at mean 0, std 1 (`Networks.raw_obs_indices`)."""
+    actor = running_statistics.update(normalizer_params["actor"], actor_obs, pmap_axis_name=None)
+    if len(raw_actor):
+        idx = np.asarray(raw_actor)
+        actor = actor.replace(mean=actor.mean.at[idx].set(0.0), std=actor.std.at[idx].set(1.0))
     return {
-        "actor": running_statistics.update(normalizer_params["actor"], actor_obs, pmap_axis_name=None),
+        "actor": actor,
         "critic": running_statistics.update(normalizer_params["critic"], critic_obs, pmap_axis_name=None),
     }

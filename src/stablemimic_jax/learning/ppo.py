@@ -149,7 +149,8 @@ class Trainer:
             command, getup = load_libraries(cfg, robot)
         self.env = G1Env(command, getup, cfg.env, robot=robot, num_envs=cfg.ppo.num_envs)
         p = cfg.ppo
-        self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=self.env.layout)
+        self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=self.env.layout,
+                                        reference_skip=p.reference_skip, robot=self.env.robot)
         self.optimizer = make_optimizer(p.max_grad_norm, p.learning_rate, p.grad_clip)
         self.loss_config = p.loss_config()
         self._vreset = jax.vmap(self.env.reset, in_axes=(0, None))
@@ -208,7 +209,8 @@ class Trainer:
 
     def _warm_fn(self, ts: TrainingState, traj: "Transition") -> TrainingState:
         p = self.cfg.ppo
-        return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs),
+        return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
+                                       self.networks.raw_obs_indices),
                                   env_steps=add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps)))
 
     def abstract_state(self) -> TrainingState:
@@ -261,7 +263,8 @@ class Trainer:
         p = self.cfg.ppo
         rng, k_epochs = jax.random.split(ts.rng)
         batch = self._advantages(traj)
-        new_norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs)
+        new_norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
+                                       self.networks.raw_obs_indices)
         norm = new_norm if p.normalize_before_update else ts.normalizer
         params, opt_state, lm = self._epochs(ts.params, ts.opt_state, norm, batch, k_epochs)
         # failure-adaptive sampler: failures credited to the phase bin where they happened

@@ -243,7 +243,8 @@ class WMTrainer:
             command, getup = load_libraries(cfg, robot)
         self.env = env = G1Env(command, getup, cfg.env, robot=robot, num_envs=cfg.ppo.num_envs)
         p, w = cfg.ppo, cfg.wm
-        self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=env.layout)
+        self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=env.layout,
+                                        reference_skip=p.reference_skip, robot=env.robot)
         self.loss_config = p.loss_config()
         # Imagination runs on MJX's JAX kinematics whatever env.physics_impl is.
         self.kin_model = P.put_model(env.mj_model, impl="jax")
@@ -304,7 +305,8 @@ class WMTrainer:
         return ts
 
     def _warm_fn(self, ts, traj: Collected):
-        return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs)))
+        return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
+                                       self.networks.raw_obs_indices)))
 
     def abstract_state(self) -> WMTrainingState:
         return jax.eval_shape(self._init_fn, jax.random.PRNGKey(0))
@@ -573,7 +575,8 @@ class WMTrainer:
 
         new, lm = jax.lax.cond(ready, learn, wait, ts)
         sampler = update_from_rollout(ts.sampler, traj.info, self.cfg.env.reset.failure_ema)
-        norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs)
+        norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
+                                       self.networks.raw_obs_indices)
         fields = ("params", "actor", "model", "opt_state")
         ok = all_finite([getattr(new, f) for f in fields]) & all_finite(norm)
         kept = {f: jax.tree.map(lambda a, b: jnp.where(ok, a, b), getattr(new, f), getattr(ts, f)) for f in fields}
