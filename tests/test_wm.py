@@ -282,3 +282,41 @@ def test_compare_learners_plots_two_runs_and_prints_the_table(tmp_path, capsys):
     assert rows[0].split("|")[-3].strip() == f"{2 / 6:.3f}"
     assert CL.main([str(tmp_path / "nope"), "--out", str(tmp_path / "d.png")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_imagination_starts_balanced_by_regime(wm_tiny):
+    """``wm.command_start_share``: the policy step's start states come from the command regimes
+    (tracking, transition) in that share, the rest from recovery, whatever the buffer's mix; -1
+    draws them as they come; a kind in short supply is filled in by the other."""
+    import copy
+
+    from stablemimic_jax.envs.regimes import RECOVERY, TRACKING, TRANSITION
+
+    cfg, tr = wm_tiny
+    slots, envs, n = 64, cfg.ppo.num_envs, cfg.wm.policy_batch * 16
+    rng = np.random.default_rng(0)
+
+    def buffer(command_share):
+        regime = np.where(rng.uniform(size=(slots, envs)) < command_share, TRACKING, RECOVERY)
+        regime[(regime == TRACKING) & (rng.uniform(size=(slots, envs)) < 0.2)] = TRANSITION
+        ident = np.arange(slots * envs).reshape(slots, envs)
+        return regime, W.Buffer(items={"state": {"regime": jnp.asarray(regime, jnp.int32), "id": jnp.asarray(ident)}},
+                                ptr=jnp.asarray(5, jnp.int32), count=jnp.asarray(slots, jnp.int32))
+
+    def starts(buf, share, seed=0):
+        regime, b = buf
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, [f"wm.policy_batch={n}", f"wm.command_start_share={share}"])
+        got = jax.jit(t._sample_starts)(b, jax.random.PRNGKey(seed))
+        reg, ids = np.asarray(got["regime"]), np.asarray(got["id"])
+        assert reg.shape == (n,) and np.array_equal(regime.reshape(-1)[ids], reg)  # rows stay together
+        return float(np.mean(reg != RECOVERY))
+
+    mixed = buffer(0.18)
+    assert abs(starts(mixed, -1) - np.mean(mixed[0] != RECOVERY)) < 0.08
+    assert starts(mixed, 0.5) == 0.5 and starts(mixed, 0.0) == 0.0 and starts(mixed, 0.25, seed=1) == 0.25
+    assert starts(mixed, 1.0) == 1.0  # 8 x 0.18 n candidates of the command kind: enough
+    scarce = buffer(0.05)
+    assert 0.2 < starts(scarce, 1.0) < 0.6  # about 8 x 0.05 n of them: recovery fills in the rest
+    with pytest.raises(ValueError, match="wm.command_start_share"):
+        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_start_share=1.5"]))

@@ -344,6 +344,12 @@ class WMConfig:
     survival_temperature: float = 0.1  # soft termination: sigmoid((thr - err) / (temperature * thr))
     ema: float = 0.995                # EMA of the actor params: the policy evaluated and exported
     optimizer: str = "adam"           # "adam", or "muon" (optax.contrib.muon on the hidden weight matrices)
+    # Share of the imagination's start states in the command regimes (tracking or transition), the
+    # rest from recovery; -1: as they come in the buffer. Recovery episodes last far longer than
+    # tracking ones (82 % of the env steps of the first H200 run were recovery), so uniform starts
+    # give the policy's objective mostly get-up states; 0.5 weights the two as the paper's reset
+    # split does. Drawn from 8 x policy_batch candidates; short of one kind, the other fills in.
+    command_start_share: float = -1.0
 
 
 @dataclass(frozen=True)
@@ -483,6 +489,8 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append(f"wm.ema must be in [0, 1), got {w.ema}")
     if w.action_noise < 0.0:
         errs.append(f"wm.action_noise must be >= 0, got {w.action_noise}")
+    if not (w.command_start_share == -1.0 or 0.0 <= w.command_start_share <= 1.0):
+        errs.append(f"wm.command_start_share must be in [0, 1] or -1 (as in the buffer), got {w.command_start_share}")
     if not w.model_hidden or any(h < 1 for h in w.model_hidden):
         errs.append(f"wm.model_hidden must be one or more layer widths >= 1, got {w.model_hidden}")
     if cfg.learner == "wm" and p.num_envs >= 1:

@@ -52,7 +52,7 @@ from stablemimic_jax.config import TrainConfig, check_choice, validate_config
 from stablemimic_jax.envs import features as F
 from stablemimic_jax.envs import terminations as T
 from stablemimic_jax.envs.randomization import randomized_model
-from stablemimic_jax.envs.regimes import TRACKING
+from stablemimic_jax.envs.regimes import RECOVERY, TRACKING
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.losses import gate_losses, masked_mean
@@ -441,11 +441,26 @@ class WMTrainer:
         return model, opt_state, dict(loss=loss, per_step=per_step, grad_norm=gn)
 
     # ------------------------------------------------------------------ imagination
+    START_CANDIDATES = 8  # candidates per start state when the starts are balanced by regime
+
     def _sample_starts(self, buf: Buffer, key):
-        n = self.cfg.wm.policy_batch
-        kt, ke = jax.random.split(key)
-        slot = chronological_slot(buf, jax.random.randint(kt, (n,), 0, jnp.maximum(buf.count, 1)))
-        env = jax.random.randint(ke, (n,), 0, self.cfg.ppo.num_envs)
+        """``policy_batch`` buffer states, uniform over the written slots and envs; with
+        ``wm.command_start_share`` s >= 0, the first round(s n) from the command regimes (tracking,
+        transition) and the rest from recovery, each picked at random among `START_CANDIDATES` x n
+        uniform candidates (a kind with too few candidates is filled in by the other)."""
+        n, share = self.cfg.wm.policy_batch, self.cfg.wm.command_start_share
+        m = n if share < 0 else n * self.START_CANDIDATES
+        kt, ke, kc = jax.random.split(key, 3)
+        slot = chronological_slot(buf, jax.random.randint(kt, (m,), 0, jnp.maximum(buf.count, 1)))
+        env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
+        if share >= 0:
+            command = (buf.items["state"]["regime"][slot, env] != RECOVERY).astype(jnp.float32)
+            u = jax.random.uniform(kc, (m,))  # score > 1 for the wanted kind: top-k is a random pick of it
+            n_cmd = int(round(share * n))
+            _, i_cmd = jax.lax.top_k(command + u, n_cmd)
+            _, i_rec = jax.lax.top_k(1.0 - command + u, n - n_cmd)
+            pick = jnp.concatenate([i_cmd, i_rec])
+            slot, env = slot[pick], env[pick]
         return jax.tree.map(lambda x: x[slot, env], buf.items["state"])
 
     def _imagined_step(self, actor_params, params, model, ts, state, key):
