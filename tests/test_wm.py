@@ -320,3 +320,24 @@ def test_imagination_starts_balanced_by_regime(wm_tiny):
     assert 0.2 < starts(scarce, 1.0) < 0.6  # about 8 x 0.05 n of them: recovery fills in the rest
     with pytest.raises(ValueError, match="wm.command_start_share"):
         Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_start_share=1.5"]))
+
+
+def test_expert_credit_by_regime_routes_each_experts_gradient():
+    """``wm.expert_credit="regime"``: the same mean as the actor's blend, but the motion expert's
+    gradient only from command-regime states and the recovery expert's only from recovery ones;
+    the gate keeps its gradient."""
+    rng = np.random.default_rng(0)
+    w = jax.nn.softmax(jnp.asarray(rng.normal(size=(6, 2)), jnp.float32))
+    mu = jnp.asarray(rng.normal(size=(6, 2, N.ACTION)), jnp.float32)
+    motion = jnp.asarray([1, 1, 0, 0, 1, 0], jnp.float32)
+    blend = w[:, :1] * mu[:, 0] + w[:, 1:] * mu[:, 1]
+    np.testing.assert_array_equal(np.asarray(W.credit_by_regime(w, mu, motion)), np.asarray(blend))
+    g_mu, g_w = jax.grad(lambda m, g: jnp.sum(W.credit_by_regime(g, m, motion)), argnums=(0, 1))(mu, w)
+    g_mu, g_w = np.asarray(g_mu), np.asarray(g_w)
+    m = np.asarray(motion, bool)
+    assert np.all(g_mu[m, 1] == 0) and np.all(g_mu[~m, 0] == 0)
+    np.testing.assert_allclose(g_mu[m, 0], np.broadcast_to(np.asarray(w)[m, :1], g_mu[m, 0].shape), rtol=1e-6)
+    np.testing.assert_allclose(g_mu[~m, 1], np.broadcast_to(np.asarray(w)[~m, 1:], g_mu[~m, 1].shape), rtol=1e-6)
+    np.testing.assert_allclose(g_w, np.asarray(jnp.sum(mu, -1)), rtol=1e-5)  # the gate: both experts
+    with pytest.raises(ValueError, match="wm.expert_credit"):
+        Cfg.validate_config(Cfg.make_config("moe", "smoke", ["learner=wm", "wm.expert_credit=gate"]))

@@ -32,6 +32,7 @@ CHOICES = {
     "ppo.transition_coef_on": ("gate_ce", "alignment"),
     "learner": ("ppo", "wm"),
     "wm.optimizer": ("adam", "muon"),
+    "wm.expert_credit": ("blend", "regime"),
 }
 
 
@@ -350,6 +351,12 @@ class WMConfig:
     # give the policy's objective mostly get-up states; 0.5 weights the two as the paper's reset
     # split does. Drawn from 8 x policy_batch candidates; short of one kind, the other fills in.
     command_start_share: float = -1.0
+    # Which expert the imagined return's gradient trains (the MoE actor): "blend" (default) as the
+    # gate blends them, so the motion expert also learns from get-up states in proportion to its
+    # gate weight there; "regime": the privileged regime label routes it, the motion expert
+    # learning only from command-regime states (and recovered-like ones), the recovery expert only
+    # from recovery states; the action, the gate's gradient and the gate losses are unchanged.
+    expert_credit: str = "blend"
 
 
 @dataclass(frozen=True)
@@ -505,7 +512,7 @@ def validate_config(cfg: TrainConfig) -> None:
         if cfg.devices > 1:
             errs.append(f"learner=wm runs on one device (devices={cfg.devices})")
     values = {"env.physics_impl": cfg.env.physics_impl, "env.warp_graph_mode": cfg.env.warp_graph_mode,
-              "learner": cfg.learner, "wm.optimizer": w.optimizer,
+              "learner": cfg.learner, "wm.optimizer": w.optimizer, "wm.expert_credit": w.expert_credit,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
                                                       "transition_coef_on")}}

@@ -208,6 +208,17 @@ class Collected(NamedTuple):
     info: dict
 
 
+def credit_by_regime(gate_weights, expert_means, motion):
+    """The MoE mean ``w_m mu_m + w_r mu_r`` (the same value as the actor's) with each expert's
+    gradient kept only where the regime label says it acts (``wm.expert_credit="regime"``):
+    ``motion`` 1 keeps the motion expert's, 0 the recovery expert's; the gate's is kept."""
+    keep = lambda mu, k: k * mu + (1.0 - k) * jax.lax.stop_gradient(mu)
+    mu_m = keep(expert_means[..., N.GATE_MOTION, :], motion[..., None])
+    mu_r = keep(expert_means[..., N.GATE_RECOVERY, :], 1.0 - motion[..., None])
+    return (gate_weights[..., N.GATE_MOTION:N.GATE_MOTION + 1] * mu_m
+            + gate_weights[..., N.GATE_RECOVERY:N.GATE_RECOVERY + 1] * mu_r)
+
+
 def make_optimizer(lr: float, max_grad_norm: float, kind: str = "adam") -> optax.GradientTransformation:
     """Gradient-norm clip then Adam, or Muon (``optax.contrib.muon``: Newton-Schulz orthogonalized
     momentum on 2-D weight matrices, Adam on biases, norms and scalars)."""
@@ -469,6 +480,9 @@ class WMTrainer:
         cfg, env = self.cfg, self.env
         k_a, k_obs = jax.random.split(key)
         mean, aux = self._policy_mean(actor_params, ts.normalizer, state.obs)
+        if cfg.wm.expert_credit == "regime" and "expert_means" in aux:
+            motion = ((state.regime != RECOVERY) | state.recovered_like).astype(jnp.float32)
+            mean = credit_by_regime(aux["gate_weights"], aux["expert_means"], motion)
         action = jnp.clip(mean + cfg.wm.action_noise * jax.random.normal(k_a, mean.shape),
                           -cfg.env.action_clip, cfg.env.action_clip)
         qpos, qvel = self.predict(model, ts.model_stats, state.data.qpos, state.data.qvel, action,
