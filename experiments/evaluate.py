@@ -42,7 +42,9 @@ import os
 from stablemimic_jax.xla_flags import add_xla_flags
 
 # One thread per worker process (set before jax / onnxruntime load; inherited by spawned workers).
-add_xla_flags("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
+# (Not "intra_op_parallelism_threads=1", which this line carried before: it is no XLA flag, and XLA
+# stops reading XLA_FLAGS at it, so every flag after it was silently dropped.)
+add_xla_flags("--xla_cpu_multi_thread_eigen=false")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402

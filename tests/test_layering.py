@@ -306,11 +306,32 @@ def test_xla_flags_are_merged_never_overwritten():
     from stablemimic_jax.xla_flags import add_xla_flags, merged_xla_flags
     import os
 
+    import pytest
+
     assert merged_xla_flags(None, "--a=1") == "--a=1"
-    assert merged_xla_flags("--a=2 --b", "--a=1", "--c=3", "d=4") == "--a=2 --b --c=3 d=4"
+    assert merged_xla_flags("--a=2 --b", "--a=1", "--c=3") == "--a=2 --b --c=3"
+    with pytest.raises(ValueError, match="must start with '--'"):  # XLA would drop every flag after it
+        merged_xla_flags(None, "intra_op_parallelism_threads=1")
     env = {"XLA_FLAGS": "--xla_backend_optimization_level=2"}
     out = add_xla_flags(*TEST_XLA_FLAGS, "--xla_force_host_platform_device_count=2", environ=env)
     assert out.split() == ["--xla_backend_optimization_level=2", "--xla_llvm_disable_expensive_passes=true",
                            "--xla_force_host_platform_device_count=2"] and env["XLA_FLAGS"] == out
     have = os.environ["XLA_FLAGS"].split()
     assert all(f in have or f.split("=")[0] in " ".join(have) for f in TEST_XLA_FLAGS)
+
+
+def test_a_flag_added_after_the_evaluators_still_reaches_xla():
+    """experiments/evaluate.py adds its one-thread flag at import; a device count added after it
+    (test_multidevice's) still takes effect: every word of XLA_FLAGS is a real "--" flag (a bare
+    ``intra_op_parallelism_threads=1`` there once made XLA drop everything after it)."""
+    import os
+
+    code = ("import experiments.evaluate\n"
+            "from stablemimic_jax.xla_flags import add_xla_flags\n"
+            "add_xla_flags('--xla_force_host_platform_device_count=2')\n"
+            "import jax\n"
+            "print(len(jax.devices()))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=600,
+                         env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "2", out.stdout

@@ -20,6 +20,9 @@ def _name(flag: str) -> str:
 def merged_xla_flags(current: str | None, *flags: str) -> str:
     """``current`` (a space-separated ``XLA_FLAGS`` value, or None) plus each of ``flags`` whose
     name it does not set yet."""
+    for f in flags:
+        if not f.startswith("--"):  # XLA stops reading XLA_FLAGS at a word without "--": the rest is lost
+            raise ValueError(f"XLA flag {f!r} must start with '--'")
     have = (current or "").split()
     names = {_name(f) for f in have}
     return " ".join(have + [f for f in flags if _name(f) not in names])
