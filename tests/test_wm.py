@@ -296,7 +296,7 @@ def test_imagination_starts_balanced_by_regime(wm_tiny):
     slots, envs, n = 64, cfg.ppo.num_envs, cfg.wm.policy_batch * 16
     rng = np.random.default_rng(0)
 
-    def buffer(command_share):
+    def buffer(command_share, slots=slots):
         regime = np.where(rng.uniform(size=(slots, envs)) < command_share, TRACKING, RECOVERY)
         regime[(regime == TRACKING) & (rng.uniform(size=(slots, envs)) < 0.2)] = TRANSITION
         ident = np.arange(slots * envs).reshape(slots, envs)
@@ -318,6 +318,12 @@ def test_imagination_starts_balanced_by_regime(wm_tiny):
     assert starts(mixed, 1.0) == 1.0  # 8 x 0.18 n candidates of the command kind: enough
     scarce = buffer(0.05)
     assert 0.2 < starts(scarce, 1.0) < 0.6  # about 8 x 0.05 n of them: recovery fills in the rest
+    t = copy.copy(tr)
+    t.cfg = Cfg.apply_overrides(cfg, [f"wm.policy_batch={n}", "wm.command_start_share=0.5"])
+    big = buffer(0.05, slots=2048)  # 16k states: the candidates themselves rarely repeat
+    got = jax.jit(t._sample_starts)(big[1], jax.random.PRNGKey(2))
+    assert 0.6 < float(np.mean(np.asarray(got["regime"])[: n // 2] != RECOVERY)) < 1.0  # ~0.8 n/2 command candidates: filled
+    assert len(np.unique(np.asarray(got["id"]))) >= n - 3  # the fill-in is new states, not the other kind's picks
     with pytest.raises(ValueError, match="wm.command_start_share"):
         Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_start_share=1.5"]))
 
@@ -341,3 +347,5 @@ def test_expert_credit_by_regime_routes_each_experts_gradient():
     np.testing.assert_allclose(g_w, np.asarray(jnp.sum(mu, -1)), rtol=1e-5)  # the gate: both experts
     with pytest.raises(ValueError, match="wm.expert_credit"):
         Cfg.validate_config(Cfg.make_config("moe", "smoke", ["learner=wm", "wm.expert_credit=gate"]))
+    with pytest.raises(ValueError, match="wm.expert_credit=regime routes"):
+        Cfg.validate_config(Cfg.make_config("mlp", "smoke", ["learner=wm", "wm.expert_credit=regime"]))

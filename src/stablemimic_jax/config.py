@@ -496,6 +496,9 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append(f"wm.ema must be in [0, 1), got {w.ema}")
     if w.action_noise < 0.0:
         errs.append(f"wm.action_noise must be >= 0, got {w.action_noise}")
+    if cfg.learner == "wm" and w.expert_credit == "regime" and cfg.actor != "moe":
+        errs.append(f"wm.expert_credit=regime routes the MoE experts' gradients; actor {cfg.actor!r} has none "
+                    "(use wm.expert_credit=blend)")
     if not (w.command_start_share == -1.0 or 0.0 <= w.command_start_share <= 1.0):
         errs.append(f"wm.command_start_share must be in [0, 1] or -1 (as in the buffer), got {w.command_start_share}")
     if not w.model_hidden or any(h < 1 for h in w.model_hidden):

@@ -137,17 +137,17 @@ def reference_skip_indices(layout: ObsLayout = LAYOUT) -> tuple[int, ...]:
 
 class ReferenceSkip(nn.Module):
     """``obs[index] * scale + offset``: with ``scale = 1 / action_scale`` and ``offset = -q_default
-    / action_scale`` (the robot's, ``init``), the action that makes the PD target the reference
-    joint position ``obs[index]``. Without ``init`` (an actor rebuilt to apply checkpointed params)
+    / action_scale`` (the robot's, ``init_values``), the action that makes the PD target the reference
+    joint position ``obs[index]``. Without ``init_values`` (an actor rebuilt to apply checkpointed params)
     the params start at scale 1, offset 0."""
 
     index: tuple[int, ...]
-    init: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    init_values: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         n = len(self.index)
-        scale0, offset0 = self.init if self.init is not None else ((1.0,) * n, (0.0,) * n)
+        scale0, offset0 = self.init_values if self.init_values is not None else ((1.0,) * n, (0.0,) * n)
         scale = self.param("scale", lambda _: jnp.asarray(scale0, jnp.float32))
         offset = self.param("offset", lambda _: jnp.asarray(offset0, jnp.float32))
         return obs[..., np.asarray(self.index)] * scale + offset

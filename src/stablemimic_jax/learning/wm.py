@@ -469,7 +469,7 @@ class WMTrainer:
             u = jax.random.uniform(kc, (m,))  # score > 1 for the wanted kind: top-k is a random pick of it
             n_cmd = int(round(share * n))
             _, i_cmd = jax.lax.top_k(command + u, n_cmd)
-            _, i_rec = jax.lax.top_k(1.0 - command + u, n - n_cmd)
+            _, i_rec = jax.lax.top_k((1.0 - command + u).at[i_cmd].set(-jnp.inf), n - n_cmd)  # no repeats
             pick = jnp.concatenate([i_cmd, i_rec])
             slot, env = slot[pick], env[pick]
         return jax.tree.map(lambda x: x[slot, env], buf.items["state"])
