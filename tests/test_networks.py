@@ -285,8 +285,8 @@ def test_reference_skip_makes_a_fresh_actor_replay_the_reference(kind):
         np.testing.assert_array_equal(e_skip[:, 1], e_plain[:, 1])
     else:
         np.testing.assert_allclose(np.asarray(m_skip) - np.asarray(m_plain), expected, rtol=1e-5, atol=1e-4)
-    norm = N.update_normalizer_params(N.init_normalizer_params(), jnp.asarray(obs) * 3 + 1,
-                                      jnp.zeros((5, N.CRITIC_OBS)), with_skip.raw_obs_indices)
+    norm = with_skip.update_normalizer(N.init_normalizer_params(), jnp.asarray(obs) * 3 + 1,
+                                       jnp.zeros((5, N.CRITIC_OBS)))  # the trainers' call
     mean, std = np.asarray(norm["actor"].mean), np.asarray(norm["actor"].std)
     assert np.all(mean[idx] == 0.0) and np.all(std[idx] == 1.0)
     rest = np.setdiff1d(np.arange(N.ACTOR_OBS), idx)

@@ -250,6 +250,11 @@ class Networks:
     layout: ObsLayout = LAYOUT
     raw_obs_indices: tuple[int, ...] = ()  # actor-obs entries the normalizer leaves as they are
 
+    def update_normalizer(self, normalizer_params: "NormalizerParams", actor_obs: jax.Array,
+                          critic_obs: jax.Array) -> "NormalizerParams":
+        """`update_normalizer_params` with this actor's `raw_obs_indices` (the trainers' one call)."""
+        return update_normalizer_params(normalizer_params, actor_obs, critic_obs, self.raw_obs_indices)
+
 
 def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.0,
                   layout: ObsLayout = LAYOUT, reference_skip: bool = False, robot: Any = None) -> Networks:

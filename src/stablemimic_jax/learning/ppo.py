@@ -209,8 +209,8 @@ class Trainer:
 
     def _warm_fn(self, ts: TrainingState, traj: "Transition") -> TrainingState:
         p = self.cfg.ppo
-        return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
-                                       self.networks.raw_obs_indices),
+        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
+        return strong_types(ts.replace(normalizer=norm,
                                   env_steps=add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps)))
 
     def abstract_state(self) -> TrainingState:
@@ -263,8 +263,7 @@ class Trainer:
         p = self.cfg.ppo
         rng, k_epochs = jax.random.split(ts.rng)
         batch = self._advantages(traj)
-        new_norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
-                                       self.networks.raw_obs_indices)
+        new_norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
         norm = new_norm if p.normalize_before_update else ts.normalizer
         params, opt_state, lm = self._epochs(ts.params, ts.opt_state, norm, batch, k_epochs)
         # failure-adaptive sampler: failures credited to the phase bin where they happened

@@ -316,8 +316,8 @@ class WMTrainer:
         return ts
 
     def _warm_fn(self, ts, traj: Collected):
-        return strong_types(ts.replace(normalizer=N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
-                                       self.networks.raw_obs_indices)))
+        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
+        return strong_types(ts.replace(normalizer=norm))
 
     def abstract_state(self) -> WMTrainingState:
         return jax.eval_shape(self._init_fn, jax.random.PRNGKey(0))
@@ -604,8 +604,7 @@ class WMTrainer:
 
         new, lm = jax.lax.cond(ready, learn, wait, ts)
         sampler = update_from_rollout(ts.sampler, traj.info, self.cfg.env.reset.failure_ema)
-        norm = N.update_normalizer_params(ts.normalizer, traj.obs, traj.critic_obs,
-                                       self.networks.raw_obs_indices)
+        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
         fields = ("params", "actor", "model", "opt_state")
         ok = all_finite([getattr(new, f) for f in fields]) & all_finite(norm)
         kept = {f: jax.tree.map(lambda a, b: jnp.where(ok, a, b), getattr(new, f), getattr(ts, f)) for f in fields}
