@@ -328,6 +328,43 @@ def test_imagination_starts_balanced_by_regime(wm_tiny):
         Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_start_share=1.5"]))
 
 
+def test_model_windows_balanced_by_regime(wm_tiny):
+    """``wm.command_model_share``: the world model's windows start in a command regime in that
+    share (the window's first state), the rest in recovery; each window is still model_window + 1 consecutive
+    slots of one env; -1 draws them as they come."""
+    import copy
+
+    from stablemimic_jax.envs.regimes import RECOVERY, TRACKING
+
+    cfg, tr = wm_tiny
+    slots, envs, n, win_len = 96, cfg.ppo.num_envs, 128, cfg.wm.model_window
+    rng = np.random.default_rng(1)
+    regime = np.where(rng.uniform(size=(slots, envs)) < 0.15, TRACKING, RECOVERY)
+    ident = np.arange(slots * envs, dtype=np.float32).reshape(slots, envs)
+    qpos = np.zeros((slots, envs, 3), np.float32)
+    qpos[..., 0] = ident
+    buf = W.Buffer(items={"state": {"regime": jnp.asarray(regime, jnp.int32), "qpos": jnp.asarray(qpos),
+                                    "qvel": jnp.asarray(qpos), "rand": jnp.zeros((slots, envs, 1))},
+                          "action": jnp.zeros((slots, envs, 2)), "done": jnp.zeros((slots, envs))},
+                   ptr=jnp.asarray(7, jnp.int32), count=jnp.asarray(slots, jnp.int32))
+
+    def first_regimes(share, seed=0):
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, [f"wm.model_batch={n}", f"wm.command_model_share={share}"])
+        t._context = lambda rand: jnp.zeros((6,))
+        win = jax.jit(t._sample_windows)(buf, jax.random.PRNGKey(seed))
+        ids = np.asarray(win.qpos[..., 0]).astype(int)  # (W+1, n)
+        assert ids.shape == (win_len + 1, n)
+        slot, env = ids // envs, ids % envs
+        assert np.all(env == env[0]) and np.all((slot - slot[0]) % slots == np.arange(win_len + 1)[:, None])
+        return float(np.mean(regime.reshape(-1)[ids[0]] != RECOVERY))
+
+    assert abs(first_regimes(-1) - 0.15) < 0.1
+    assert first_regimes(0.5) == 0.5 and first_regimes(0.0) == 0.0 and first_regimes(0.25, seed=3) == 0.25
+    with pytest.raises(ValueError, match="wm.command_model_share"):
+        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_model_share=-0.5"]))
+
+
 def test_expert_credit_by_regime_routes_each_experts_gradient():
     """``wm.expert_credit="regime"``: the same mean as the actor's blend, but the motion expert's
     gradient only from command-regime states and the recovery expert's only from recovery ones;

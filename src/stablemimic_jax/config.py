@@ -351,6 +351,10 @@ class WMConfig:
     # give the policy's objective mostly get-up states; 0.5 weights the two as the paper's reset
     # split does. Drawn from 8 x policy_batch candidates; short of one kind, the other fills in.
     command_start_share: float = -1.0
+    # The same for the world model's training windows (by the regime of each window's first
+    # state): -1 as they come; 0.5 fits the model on the command regimes' states as much as on
+    # get-up ones, where uniform windows give it mostly lying and rising robots.
+    command_model_share: float = -1.0
     # Which expert the imagined return's gradient trains (the MoE actor): "blend" (default) as the
     # gate blends them, so the motion expert also learns from get-up states in proportion to its
     # gate weight there; "regime": the privileged regime label routes it, the motion expert
@@ -499,8 +503,10 @@ def validate_config(cfg: TrainConfig) -> None:
     if cfg.learner == "wm" and w.expert_credit == "regime" and cfg.actor != "moe":
         errs.append(f"wm.expert_credit=regime routes the MoE experts' gradients; actor {cfg.actor!r} has none "
                     "(use wm.expert_credit=blend)")
-    if not (w.command_start_share == -1.0 or 0.0 <= w.command_start_share <= 1.0):
-        errs.append(f"wm.command_start_share must be in [0, 1] or -1 (as in the buffer), got {w.command_start_share}")
+    for name in ("command_start_share", "command_model_share"):
+        v = getattr(w, name)
+        if not (v == -1.0 or 0.0 <= v <= 1.0):
+            errs.append(f"wm.{name} must be in [0, 1] or -1 (as in the buffer), got {v}")
     if not w.model_hidden or any(h < 1 for h in w.model_hidden):
         errs.append(f"wm.model_hidden must be one or more layer widths >= 1, got {w.model_hidden}")
     if cfg.learner == "wm" and p.num_envs >= 1:

@@ -219,6 +219,18 @@ def credit_by_regime(gate_weights, expert_means, motion):
             + gate_weights[..., N.GATE_RECOVERY:N.GATE_RECOVERY + 1] * mu_r)
 
 
+def pick_by_share(command, key, n: int, share: float):
+    """Indices of ``n`` of the candidates (``command``: (m,) bool, the candidate is in a command
+    regime), round(share n) command ones first, then the rest; each a random pick of its kind
+    without repeats, a kind with too few candidates filled in by new ones of the other."""
+    command = command.astype(jnp.float32)
+    u = jax.random.uniform(key, command.shape)  # score > 1 for the wanted kind: top-k is a random pick of it
+    n_cmd = int(round(share * n))
+    _, i_cmd = jax.lax.top_k(command + u, n_cmd)
+    _, i_rec = jax.lax.top_k((1.0 - command + u).at[i_cmd].set(-jnp.inf), n - n_cmd)  # no repeats
+    return jnp.concatenate([i_cmd, i_rec])
+
+
 def make_optimizer(lr: float, max_grad_norm: float, kind: str = "adam") -> optax.GradientTransformation:
     """Gradient-norm clip then Adam, or Muon (``optax.contrib.muon``: Newton-Schulz orthogonalized
     momentum on 2-D weight matrices, Adam on biases, norms and scalars)."""
@@ -408,10 +420,18 @@ class WMTrainer:
 
     # ------------------------------------------------------------------ model fit
     def _sample_windows(self, buf: Buffer, key) -> ModelWindow:
-        W, n = self.cfg.wm.model_window, self.cfg.wm.model_batch
-        kt, ke = jax.random.split(key)
-        start = jax.random.randint(kt, (n,), 0, jnp.maximum(buf.count - W, 1))
-        env = jax.random.randint(ke, (n,), 0, self.cfg.ppo.num_envs)
+        """``model_batch`` windows of ``model_window`` steps, uniform over the written slots and
+        envs; with ``wm.command_model_share`` s >= 0, round(s n) of them start in a command
+        regime and the rest in recovery (as `_sample_starts`)."""
+        W, n, share = self.cfg.wm.model_window, self.cfg.wm.model_batch, self.cfg.wm.command_model_share
+        m = n if share < 0 else n * self.START_CANDIDATES
+        kt, ke, kc = jax.random.split(key, 3)
+        start = jax.random.randint(kt, (m,), 0, jnp.maximum(buf.count - W, 1))
+        env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
+        if share >= 0:
+            pick = pick_by_share(buf.items["state"]["regime"][chronological_slot(buf, start), env] != RECOVERY,
+                                 kc, n, share)
+            start, env = start[pick], env[pick]
         slot = chronological_slot(buf, start[None] + jnp.arange(W + 1)[:, None])  # (W+1, n)
         get = lambda x: x[slot, env[None]]
         st = buf.items["state"]
@@ -465,12 +485,7 @@ class WMTrainer:
         slot = chronological_slot(buf, jax.random.randint(kt, (m,), 0, jnp.maximum(buf.count, 1)))
         env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
         if share >= 0:
-            command = (buf.items["state"]["regime"][slot, env] != RECOVERY).astype(jnp.float32)
-            u = jax.random.uniform(kc, (m,))  # score > 1 for the wanted kind: top-k is a random pick of it
-            n_cmd = int(round(share * n))
-            _, i_cmd = jax.lax.top_k(command + u, n_cmd)
-            _, i_rec = jax.lax.top_k((1.0 - command + u).at[i_cmd].set(-jnp.inf), n - n_cmd)  # no repeats
-            pick = jnp.concatenate([i_cmd, i_rec])
+            pick = pick_by_share(buf.items["state"]["regime"][slot, env] != RECOVERY, kc, n, share)
             slot, env = slot[pick], env[pick]
         return jax.tree.map(lambda x: x[slot, env], buf.items["state"])
 
