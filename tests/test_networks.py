@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -254,6 +255,31 @@ def test_normalizer_wrappers_use_brax_running_statistics() -> None:
     np.testing.assert_allclose(jnp.std(a, 0), 1.0, atol=1e-3)
     np.testing.assert_allclose(jnp.mean(c, 0), 0.0, atol=1e-4)
     np.testing.assert_allclose(jnp.std(c, 0), 1.0, atol=1e-3)
+
+
+def test_normalizer_from_command_steps_only() -> None:
+    """``ppo.normalizer_from="command"``: the actor's statistics are those of the command-regime
+    steps alone (recovery steps weigh 0, however far off they lie); the critic's take all."""
+    from stablemimic_jax.config import TrainConfig
+    from stablemimic_jax.envs.regimes import RECOVERY, TRACKING, TRANSITION
+    from stablemimic_jax.learning.common import normalizer_weights
+
+    regime = jnp.asarray(np.random.default_rng(0).choice([TRACKING, TRANSITION, RECOVERY], size=(8, 16)))
+    rec = (regime == RECOVERY)[..., None]
+    actor_obs = jnp.where(rec, 50.0, 0.0) + jax.random.normal(jax.random.PRNGKey(0), (8, 16, N.ACTOR_OBS))
+    critic_obs = jnp.where(rec, 50.0, 0.0) + jax.random.normal(jax.random.PRNGKey(1), (8, 16, N.CRITIC_OBS))
+    cfg = TrainConfig()
+    assert normalizer_weights(cfg, regime) is None
+    cmd_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, normalizer_from="command"))
+    w = normalizer_weights(cmd_cfg, regime)
+    norm = jax.jit(N.update_normalizer_params)(N.init_normalizer_params(), actor_obs, critic_obs, (), w)
+    keep = np.asarray(~rec[..., 0]).reshape(-1)
+    ref = N.update_normalizer_params(N.init_normalizer_params(), actor_obs.reshape(-1, N.ACTOR_OBS)[keep],
+                                     critic_obs.reshape(-1, N.CRITIC_OBS))
+    np.testing.assert_allclose(norm["actor"].mean, ref["actor"].mean, atol=1e-5)
+    np.testing.assert_allclose(norm["actor"].std, ref["actor"].std, rtol=1e-4)
+    np.testing.assert_allclose(norm["critic"].std, ref["critic"].std, rtol=1e-5)
+    assert float(jnp.max(jnp.abs(norm["actor"].mean))) < 1.0 < float(jnp.min(norm["critic"].std))
 
 
 @pytest.mark.parametrize("kind", ["moe", "mlp"])

@@ -132,7 +132,7 @@ def test_world_model_fits_a_known_linear_system(wm_tiny):
 
     @jax.jit
     def fit(params, opt_state):
-        (loss, per_step), g = jax.value_and_grad(tr.model_loss, has_aux=True)(params, stats, win)
+        (loss, (per_step, _)), g = jax.value_and_grad(tr.model_loss, has_aux=True)(params, stats, win)
         u, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, u), opt_state, loss, per_step
 
@@ -145,6 +145,13 @@ def test_world_model_fits_a_known_linear_system(wm_tiny):
     assert float(per[0]) < 0.1 * float(per0[0]) and float(per[-1]) < 0.1 * float(per0[-1])
     # the multi-step error grows along the window before training (open loop)
     assert float(per0[-1]) > float(per0[0])
+    # per window (the logs' command / recovery split): with no done, their mean is the loss; a
+    # done on window 0's first step masks all of that window (its successor is a reset), not the others
+    now, (_, per_window) = tr.model_loss(params, stats, win)
+    assert per_window.shape == (n,) and np.isclose(float(jnp.mean(per_window)), float(now), rtol=1e-4)
+    cut = win._replace(done=win.done.at[0, 0].set(1.0))
+    _, (_, per_cut) = tr.model_loss(params, stats, cut)
+    assert np.allclose(per_cut[1:], per_window[1:]) and not np.isclose(float(per_cut[0]), float(per_window[0]))
 
 
 def test_bptt_reduces_the_imagined_loss_on_a_toy_problem():
@@ -237,6 +244,7 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
               "wm/model_loss_step_1", "wm/model_loss_step_3", "wm/grad_norm_actor", "reward/tracking",
               "episode/finished"):
         assert k in last and np.isfinite(last[k]), k
+    assert {"wm/model_loss_command", "wm/model_loss_recovery"} <= set(rows[-1])  # NaN when a kind drew no window
     assert last["wm/grad_norm_actor"] > 0.0 and last["wm/ready"] == 1.0
     # the EMA actor (evaluated, exported) moved from its init, towards the online actor
     ema, online = a.params["actor"], a.actor

@@ -30,6 +30,7 @@ CHOICES = {
     "ppo.entropy_reduction": ("mean", "sum"),
     "ppo.grad_clip": ("per_network", "global"),
     "ppo.transition_coef_on": ("gate_ce", "alignment"),
+    "ppo.normalizer_from": ("all", "command"),
     "learner": ("ppo", "wm"),
     "wm.optimizer": ("adam", "muon"),
     "wm.expert_credit": ("blend", "regime"),
@@ -270,6 +271,12 @@ class PPOConfig:
     reference_skip: bool = False
     normalizer_std_eps: float = 1e-4  # added to the running variance (std >= 0.01, as rsl_rl's eps)
     normalizer_warmup: bool = True    # statistics from one rollout before the first update
+    # Which steps the actor's observation statistics take: "all" (default), or "command": only
+    # the command regimes' (tracking, transition). Get-up states (lying, rising) widen the std of
+    # the proprio (projected gravity 3-5x on the CPU dance runs), which shrinks the tracking
+    # states' normalized inputs; "command" keeps the tracking scale, get-up inputs then reach
+    # the +-obs_clip. The critic's statistics take every step either way.
+    normalizer_from: str = "all"
     obs_clip: float = 10.0            # normalized observations clipped to +-obs_clip
     # Observation normalizer update with the rollout's obs: after the epochs (default: the loss
     # then normalizes with the statistics the rollout acted with, so the PPO ratio and the approx
@@ -524,7 +531,7 @@ def validate_config(cfg: TrainConfig) -> None:
               "learner": cfg.learner, "wm.optimizer": w.optimizer, "wm.expert_credit": w.expert_credit,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
-                                                      "transition_coef_on")}}
+                                                      "transition_coef_on", "normalizer_from")}}
     errs += [m for m in (choice_error(k, values[k]) for k in CHOICES) if m]
     if not cfg.env.action_clip > 0.0:
         errs.append(f"env.action_clip must be > 0, got {cfg.env.action_clip}")

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from stablemimic_jax.config import TrainConfig
-from stablemimic_jax.envs.regimes import REGIME_NAMES
+from stablemimic_jax.envs.regimes import RECOVERY, REGIME_NAMES
 from stablemimic_jax.learning.losses import masked_mean
 from stablemimic_jax.learning.state import STEP_BASE
 from stablemimic_jax.robots import get_robot
@@ -43,6 +43,14 @@ def load_libraries(cfg: TrainConfig, robot: RobotSpec | None = None):
 
 
 # ====================================================================== rollouts
+def normalizer_weights(cfg: TrainConfig, regime: jax.Array) -> jax.Array | None:
+    """Each rollout step's weight in the actor's observation statistics (``ppo.normalizer_from``):
+    None (all steps) or 1 on the command regimes' steps, 0 on recovery ones."""
+    if cfg.ppo.normalizer_from == "all":
+        return None
+    return (regime != RECOVERY).astype(jnp.float32)
+
+
 # The env ``info`` entries a rollout keeps (the rest is dropped inside the scan).
 INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
              "episode_tracking_return", "start_library", "reward_task", "reward_terms", "termination",

@@ -251,9 +251,10 @@ class Networks:
     raw_obs_indices: tuple[int, ...] = ()  # actor-obs entries the normalizer leaves as they are
 
     def update_normalizer(self, normalizer_params: "NormalizerParams", actor_obs: jax.Array,
-                          critic_obs: jax.Array) -> "NormalizerParams":
+                          critic_obs: jax.Array, actor_weights: jax.Array | None = None) -> "NormalizerParams":
         """`update_normalizer_params` with this actor's `raw_obs_indices` (the trainers' one call)."""
-        return update_normalizer_params(normalizer_params, actor_obs, critic_obs, self.raw_obs_indices)
+        return update_normalizer_params(normalizer_params, actor_obs, critic_obs, self.raw_obs_indices,
+                                        actor_weights)
 
 
 def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.0,
@@ -372,10 +373,14 @@ def normalize(obs: jax.Array, state: running_statistics.RunningStatisticsState,
 
 
 def update_normalizer_params(normalizer_params: NormalizerParams, actor_obs: jax.Array,
-                             critic_obs: jax.Array, raw_actor: Sequence[int] = ()) -> NormalizerParams:
+                             critic_obs: jax.Array, raw_actor: Sequence[int] = (),
+                             actor_weights: jax.Array | None = None) -> NormalizerParams:
     """Update both running statistics with a batch (any leading dims, e.g. ``(T, B, obs)``).
-    ``raw_actor``: actor-obs entries kept at mean 0, std 1 (`Networks.raw_obs_indices`)."""
-    actor = running_statistics.update(normalizer_params["actor"], actor_obs, pmap_axis_name=None)
+    ``raw_actor``: actor-obs entries kept at mean 0, std 1 (`Networks.raw_obs_indices`).
+    ``actor_weights`` (the leading dims): each sample's weight in the actor's statistics (None: 1;
+    ``ppo.normalizer_from="command"`` gives 0 to recovery steps); the critic's take every sample."""
+    actor = running_statistics.update(normalizer_params["actor"], actor_obs, weights=actor_weights,
+                                      pmap_axis_name=None)
     if len(raw_actor):
         idx = np.asarray(raw_actor)
         actor = actor.replace(mean=actor.mean.at[idx].set(0.0), std=actor.std.at[idx].set(1.0))

@@ -48,7 +48,8 @@ from stablemimic_jax.robots import get_robot
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
 from stablemimic_jax.config import TrainConfig, check_choice, validate_config
-from stablemimic_jax.learning.common import INFO_KEYS, Compiled, add_env_steps, load_libraries, rollout_metrics
+from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, load_libraries, normalizer_weights,
+                                             rollout_metrics)
 from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, ppo_loss
 from stablemimic_jax.robots.spec import RobotSpec
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
@@ -209,7 +210,8 @@ class Trainer:
 
     def _warm_fn(self, ts: TrainingState, traj: "Transition") -> TrainingState:
         p = self.cfg.ppo
-        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
+        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs,
+                                               normalizer_weights(self.cfg, traj.regime))
         return strong_types(ts.replace(normalizer=norm,
                                   env_steps=add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps)))
 
@@ -263,7 +265,8 @@ class Trainer:
         p = self.cfg.ppo
         rng, k_epochs = jax.random.split(ts.rng)
         batch = self._advantages(traj)
-        new_norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
+        new_norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs,
+                                                   normalizer_weights(self.cfg, traj.regime))
         norm = new_norm if p.normalize_before_update else ts.normalizer
         params, opt_state, lm = self._epochs(ts.params, ts.opt_state, norm, batch, k_epochs)
         # failure-adaptive sampler: failures credited to the phase bin where they happened

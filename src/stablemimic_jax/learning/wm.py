@@ -56,7 +56,8 @@ from stablemimic_jax.envs.regimes import RECOVERY, TRACKING
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.losses import gate_losses, masked_mean
-from stablemimic_jax.learning.common import INFO_KEYS, Compiled, add_env_steps, load_libraries, rollout_metrics
+from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, load_libraries, normalizer_weights,
+                                             rollout_metrics)
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, all_finite, strong_types
 from stablemimic_jax.robots import get_robot
 from stablemimic_jax.robots.spec import RobotSpec
@@ -171,6 +172,7 @@ class ModelWindow(NamedTuple):
     action: jax.Array   # (W, n, J)
     done: jax.Array     # (W, n)
     context: jax.Array  # (n, C) randomization context of the window's start
+    command: jax.Array | None = None  # (n,) 1 where the window starts in a command regime (the logs' split)
 
 
 # ====================================================================== state
@@ -328,7 +330,8 @@ class WMTrainer:
         return ts
 
     def _warm_fn(self, ts, traj: Collected):
-        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
+        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs,
+                                               normalizer_weights(self.cfg, traj.regime))
         return strong_types(ts.replace(normalizer=norm))
 
     def abstract_state(self) -> WMTrainingState:
@@ -437,12 +440,13 @@ class WMTrainer:
         st = buf.items["state"]
         ctx = jax.vmap(self._context)(jax.tree.map(lambda x: x[slot[0], env], st["rand"]))
         return ModelWindow(qpos=get(st["qpos"]), qvel=get(st["qvel"]), action=get(buf.items["action"])[:-1],
-                           done=get(buf.items["done"])[:-1], context=ctx)
+                           done=get(buf.items["done"])[:-1], context=ctx,
+                           command=(st["regime"][slot[0], env] != RECOVERY).astype(jnp.float32))
 
     def model_loss(self, model_params, stats, win: ModelWindow):
         """Open-loop multi-step loss: from the window's first real state the model is rolled on
         the real actions; the squared errors in units of each dimension's one-step change std,
-        masked once an episode ended. Returns (loss, per-step losses (W,))."""
+        masked once an episode ended. Returns (loss, (per-step losses (W,), per-window losses (n,)))."""
         scale = jnp.maximum(stats["change"].std, 1e-6)
 
         def step(carry, xs):
@@ -451,25 +455,29 @@ class WMTrainer:
             qpos, qvel = self.predict(model_params, stats, qpos, qvel, action, win.context)
             alive = alive * (1.0 - done)
             err = jnp.mean(jnp.square(state_error(q_real, v_real, qpos, qvel) / scale), axis=-1)
-            return (qpos, qvel, alive), (masked_mean(err, alive), alive)
+            return (qpos, qvel, alive), (err, alive)
 
         init = (win.qpos[0], win.qvel[0], jnp.ones(win.qpos.shape[1]))
-        _, (per_step, alive) = jax.lax.scan(step, init, (win.action, win.done, win.qpos[1:], win.qvel[1:]))
+        _, (err, alive) = jax.lax.scan(step, init, (win.action, win.done, win.qpos[1:], win.qvel[1:]))
+        per_step = jax.vmap(masked_mean)(err, alive)
         loss = jnp.sum(per_step * jnp.mean(alive, -1)) / jnp.maximum(jnp.sum(jnp.mean(alive, -1)), 1e-6)
-        return loss, per_step
+        per_window = jnp.sum(err * alive, 0) / jnp.maximum(jnp.sum(alive, 0), 1.0)
+        return loss, (per_step, per_window)
 
     def _fit_model(self, ts: WMTrainingState, key):
         grad_fn = jax.value_and_grad(self.model_loss, has_aux=True)
 
         def fit(carry, k):
             model, opt_state = carry
-            (loss, per_step), g = grad_fn(model, ts.model_stats, self._sample_windows(ts.buffer, k))
+            win = self._sample_windows(ts.buffer, k)
+            (loss, (per_step, per_window)), g = grad_fn(model, ts.model_stats, win)
             upd, opt_state = self.opt["model"].update(g, opt_state, model)
-            return (optax.apply_updates(model, upd), opt_state), (loss, per_step, optax.tree.norm(g))
+            kinds = (masked_mean(per_window, win.command, jnp.nan), masked_mean(per_window, 1.0 - win.command, jnp.nan))
+            return (optax.apply_updates(model, upd), opt_state), (loss, per_step, kinds, optax.tree.norm(g))
 
-        (model, opt_state), (loss, per_step, gn) = jax.lax.scan(
+        (model, opt_state), (loss, per_step, (cmd, rec), gn) = jax.lax.scan(
             fit, (ts.model, ts.opt_state["model"]), jax.random.split(key, self.cfg.wm.model_fits))
-        return model, opt_state, dict(loss=loss, per_step=per_step, grad_norm=gn)
+        return model, opt_state, dict(loss=loss, per_step=per_step, command=cmd, recovery=rec, grad_norm=gn)
 
     # ------------------------------------------------------------------ imagination
     START_CANDIDATES = 8  # candidates per start state when the starts are balanced by regime
@@ -619,7 +627,8 @@ class WMTrainer:
 
         new, lm = jax.lax.cond(ready, learn, wait, ts)
         sampler = update_from_rollout(ts.sampler, traj.info, self.cfg.env.reset.failure_ema)
-        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs)
+        norm = self.networks.update_normalizer(ts.normalizer, traj.obs, traj.critic_obs,
+                                               normalizer_weights(self.cfg, traj.regime))
         fields = ("params", "actor", "model", "opt_state")
         ok = all_finite([getattr(new, f) for f in fields]) & all_finite(norm)
         kept = {f: jax.tree.map(lambda a, b: jnp.where(ok, a, b), getattr(new, f), getattr(ts, f)) for f in fields}
@@ -640,6 +649,7 @@ class WMTrainer:
     def _learn_metrics(mm, pm, cm) -> dict:
         traj = pm["traj"]
         m = {"loss/model": mm["loss"][-1], "loss/policy": pm["loss"], "loss/critic": cm["loss"][-1],
+             "wm/model_loss_command": mm["command"][-1], "wm/model_loss_recovery": mm["recovery"][-1],
              "loss/gate_ce": pm["gate"]["gate_ce"], "loss/gate_consistency": pm["gate"]["gate_consistency"],
              "loss/expert_alignment": pm["gate"]["expert_alignment"],
              "wm/imagined_return": jnp.mean(pm["ret"]), "wm/imagined_reward": jnp.mean(traj["reward"]),
