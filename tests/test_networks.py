@@ -280,6 +280,13 @@ def test_normalizer_from_command_steps_only() -> None:
     np.testing.assert_allclose(norm["actor"].std, ref["actor"].std, rtol=1e-4)
     np.testing.assert_allclose(norm["critic"].std, ref["critic"].std, rtol=1e-5)
     assert float(jnp.max(jnp.abs(norm["actor"].mean))) < 1.0 < float(jnp.min(norm["critic"].std))
+    # a batch of recovery steps alone (e.g. the warm-up of a small run) leaves the actor's
+    # statistics as they were, fresh ones included, instead of 0/0
+    for start in (N.init_normalizer_params(), norm):
+        none = N.update_normalizer_params(start, actor_obs, critic_obs, (), jnp.zeros((8, 16)))
+        for new, prev in zip(jax.tree.leaves(none["actor"]), jax.tree.leaves(start["actor"])):
+            np.testing.assert_array_equal(new, prev)
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(none))
 
 
 @pytest.mark.parametrize("kind", ["moe", "mlp"])

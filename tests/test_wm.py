@@ -132,7 +132,7 @@ def test_world_model_fits_a_known_linear_system(wm_tiny):
 
     @jax.jit
     def fit(params, opt_state):
-        (loss, (per_step, _)), g = jax.value_and_grad(tr.model_loss, has_aux=True)(params, stats, win)
+        (loss, (per_step, _, _)), g = jax.value_and_grad(tr.model_loss, has_aux=True)(params, stats, win)
         u, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, u), opt_state, loss, per_step
 
@@ -145,13 +145,15 @@ def test_world_model_fits_a_known_linear_system(wm_tiny):
     assert float(per[0]) < 0.1 * float(per0[0]) and float(per[-1]) < 0.1 * float(per0[-1])
     # the multi-step error grows along the window before training (open loop)
     assert float(per0[-1]) > float(per0[0])
-    # per window (the logs' command / recovery split): with no done, their mean is the loss; a
-    # done on window 0's first step masks all of that window (its successor is a reset), not the others
-    now, (_, per_window) = tr.model_loss(params, stats, win)
-    assert per_window.shape == (n,) and np.isclose(float(jnp.mean(per_window)), float(now), rtol=1e-4)
+    # the logs' command / recovery split: the squared errors and the live mask per window step;
+    # with no done the mean error is the loss; a done on window 0's first step masks all of that
+    # window (its successor is a reset) and no other's
+    now, (_, err, alive) = tr.model_loss(params, stats, win)
+    assert err.shape == alive.shape == (Wn, n) and np.isclose(float(jnp.mean(err)), float(now), rtol=1e-4)
     cut = win._replace(done=win.done.at[0, 0].set(1.0))
-    _, (_, per_cut) = tr.model_loss(params, stats, cut)
-    assert np.allclose(per_cut[1:], per_window[1:]) and not np.isclose(float(per_cut[0]), float(per_window[0]))
+    _, (_, err_cut, alive_cut) = tr.model_loss(params, stats, cut)
+    assert float(jnp.sum(alive_cut[:, 0])) == 0.0 and float(jnp.sum(alive_cut[:, 1:])) == (Wn * (n - 1))
+    np.testing.assert_allclose(err_cut[:, 1:], err[:, 1:], rtol=1e-6)
 
 
 def test_bptt_reduces_the_imagined_loss_on_a_toy_problem():

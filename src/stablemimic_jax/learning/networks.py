@@ -378,9 +378,14 @@ def update_normalizer_params(normalizer_params: NormalizerParams, actor_obs: jax
     """Update both running statistics with a batch (any leading dims, e.g. ``(T, B, obs)``).
     ``raw_actor``: actor-obs entries kept at mean 0, std 1 (`Networks.raw_obs_indices`).
     ``actor_weights`` (the leading dims): each sample's weight in the actor's statistics (None: 1;
-    ``ppo.normalizer_from="command"`` gives 0 to recovery steps); the critic's take every sample."""
-    actor = running_statistics.update(normalizer_params["actor"], actor_obs, weights=actor_weights,
-                                      pmap_axis_name=None)
+    ``ppo.normalizer_from="command"`` gives 0 to recovery steps); the critic's take every sample.
+    A batch of zero total weight leaves the actor's statistics as they were (brax's update would
+    divide by a zero count there and stay NaN for good)."""
+    old = normalizer_params["actor"]
+    actor = running_statistics.update(old, actor_obs, weights=actor_weights, pmap_axis_name=None)
+    if actor_weights is not None:
+        some = jnp.sum(actor_weights) > 0
+        actor = jax.tree.map(lambda new, prev: jnp.where(some, new, prev), actor, old)
     if len(raw_actor):
         idx = np.asarray(raw_actor)
         actor = actor.replace(mean=actor.mean.at[idx].set(0.0), std=actor.std.at[idx].set(1.0))

@@ -446,7 +446,8 @@ class WMTrainer:
     def model_loss(self, model_params, stats, win: ModelWindow):
         """Open-loop multi-step loss: from the window's first real state the model is rolled on
         the real actions; the squared errors in units of each dimension's one-step change std,
-        masked once an episode ended. Returns (loss, (per-step losses (W,), per-window losses (n,)))."""
+        masked once an episode ended. Returns (loss, (per-step losses (W,), the squared errors
+        (W, n), the live mask (W, n)))."""
         scale = jnp.maximum(stats["change"].std, 1e-6)
 
         def step(carry, xs):
@@ -461,8 +462,7 @@ class WMTrainer:
         _, (err, alive) = jax.lax.scan(step, init, (win.action, win.done, win.qpos[1:], win.qvel[1:]))
         per_step = jax.vmap(masked_mean)(err, alive)
         loss = jnp.sum(per_step * jnp.mean(alive, -1)) / jnp.maximum(jnp.sum(jnp.mean(alive, -1)), 1e-6)
-        per_window = jnp.sum(err * alive, 0) / jnp.maximum(jnp.sum(alive, 0), 1.0)
-        return loss, (per_step, per_window)
+        return loss, (per_step, err, alive)
 
     def _fit_model(self, ts: WMTrainingState, key):
         grad_fn = jax.value_and_grad(self.model_loss, has_aux=True)
@@ -470,9 +470,10 @@ class WMTrainer:
         def fit(carry, k):
             model, opt_state = carry
             win = self._sample_windows(ts.buffer, k)
-            (loss, (per_step, per_window)), g = grad_fn(model, ts.model_stats, win)
+            (loss, (per_step, err, alive)), g = grad_fn(model, ts.model_stats, win)
             upd, opt_state = self.opt["model"].update(g, opt_state, model)
-            kinds = (masked_mean(per_window, win.command, jnp.nan), masked_mean(per_window, 1.0 - win.command, jnp.nan))
+            # the loss over the live window steps of each kind (by the window's first state)
+            kinds = tuple(masked_mean(err, alive * k[None], jnp.nan) for k in (win.command, 1.0 - win.command))
             return (optax.apply_updates(model, upd), opt_state), (loss, per_step, kinds, optax.tree.norm(g))
 
         (model, opt_state), (loss, per_step, (cmd, rec), gn) = jax.lax.scan(
