@@ -426,15 +426,8 @@ class WMTrainer:
         """``model_batch`` windows of ``model_window`` steps, uniform over the written slots and
         envs; with ``wm.command_model_share`` s >= 0, round(s n) of them start in a command
         regime and the rest in recovery (as `_sample_starts`)."""
-        W, n, share = self.cfg.wm.model_window, self.cfg.wm.model_batch, self.cfg.wm.command_model_share
-        m = n if share < 0 else n * self.START_CANDIDATES
-        kt, ke, kc = jax.random.split(key, 3)
-        start = jax.random.randint(kt, (m,), 0, jnp.maximum(buf.count - W, 1))
-        env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
-        if share >= 0:
-            pick = pick_by_share(buf.items["state"]["regime"][chronological_slot(buf, start), env] != RECOVERY,
-                                 kc, n, share)
-            start, env = start[pick], env[pick]
+        W = self.cfg.wm.model_window
+        start, env = self._draw(buf, key, self.cfg.wm.model_batch, self.cfg.wm.command_model_share, buf.count - W)
         slot = chronological_slot(buf, start[None] + jnp.arange(W + 1)[:, None])  # (W+1, n)
         get = lambda x: x[slot, env[None]]
         st = buf.items["state"]
@@ -488,15 +481,23 @@ class WMTrainer:
         ``wm.command_start_share`` s >= 0, the first round(s n) from the command regimes (tracking,
         transition) and the rest from recovery, each picked at random among `START_CANDIDATES` x n
         uniform candidates (a kind with too few candidates is filled in by the other)."""
-        n, share = self.cfg.wm.policy_batch, self.cfg.wm.command_start_share
+        i, env = self._draw(buf, key, self.cfg.wm.policy_batch, self.cfg.wm.command_start_share, buf.count)
+        slot = chronological_slot(buf, i)
+        return jax.tree.map(lambda x: x[slot, env], buf.items["state"])
+
+    def _draw(self, buf: Buffer, key, n: int, share: float, stop):
+        """``n`` (chronological index in [0, stop), env) pairs, uniform; with ``share`` >= 0 picked by
+        `pick_by_share` among `START_CANDIDATES` x n uniform candidates by the regime of the state
+        there (the starts' and the model windows' one draw)."""
         m = n if share < 0 else n * self.START_CANDIDATES
         kt, ke, kc = jax.random.split(key, 3)
-        slot = chronological_slot(buf, jax.random.randint(kt, (m,), 0, jnp.maximum(buf.count, 1)))
+        i = jax.random.randint(kt, (m,), 0, jnp.maximum(stop, 1))
         env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
         if share >= 0:
-            pick = pick_by_share(buf.items["state"]["regime"][slot, env] != RECOVERY, kc, n, share)
-            slot, env = slot[pick], env[pick]
-        return jax.tree.map(lambda x: x[slot, env], buf.items["state"])
+            pick = pick_by_share(buf.items["state"]["regime"][chronological_slot(buf, i), env] != RECOVERY,
+                                 kc, n, share)
+            i, env = i[pick], env[pick]
+        return i, env
 
     def _imagined_step(self, actor_params, params, model, ts, state, key):
         """One imagined step of one env: actor -> world model -> `G1Env.successor` (the analytic
