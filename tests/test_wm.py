@@ -338,6 +338,37 @@ def test_imagination_starts_balanced_by_regime(wm_tiny):
         Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_start_share=1.5"]))
 
 
+def test_command_starts_narrowed_by_kind(wm_tiny):
+    """``wm.command_starts_from``: with share 1 every start is of the named kind (tracking regime;
+    tracking regime of an episode begun by a tracking reset), none a transition or after a get-up."""
+    import copy
+
+    from stablemimic_jax.envs.regimes import RECOVERY, TRACKING, TRANSITION
+
+    cfg, tr = wm_tiny
+    slots, envs, n = 64, cfg.ppo.num_envs, cfg.wm.policy_batch * 8
+    rng = np.random.default_rng(3)
+    regime = rng.choice([TRACKING, TRANSITION, RECOVERY], size=(slots, envs), p=[0.3, 0.2, 0.5])
+    lib = rng.integers(0, 2, size=(slots, envs))
+    buf = W.Buffer(items={"state": {"regime": jnp.asarray(regime, jnp.int32), "start_library": jnp.asarray(lib, jnp.int32)}},
+                   ptr=jnp.asarray(0, jnp.int32), count=jnp.asarray(slots, jnp.int32))
+    got = {}
+    for kind in ("command", "tracking", "tracking_reset"):
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, [f"wm.policy_batch={n}", "wm.command_start_share=1",
+                                          f"wm.command_starts_from={kind}"])
+        s = jax.jit(t._sample_starts)(buf, jax.random.PRNGKey(0))
+        got[kind] = (np.asarray(s["regime"]), np.asarray(s["start_library"]))
+    reg, _ = got["command"]
+    assert np.all(reg != RECOVERY) and np.any(reg == TRANSITION)
+    reg, _ = got["tracking"]
+    assert np.all(reg == TRACKING)
+    reg, lib = got["tracking_reset"]
+    assert np.all(reg == TRACKING) and np.all(lib == 0)
+    with pytest.raises(ValueError, match="wm.command_starts_from"):
+        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_starts_from=dance"]))
+
+
 def test_model_windows_balanced_by_regime(wm_tiny):
     """``wm.command_model_share``: the world model's windows start in a command regime in that
     share (the window's first state), the rest in recovery; each window is still model_window + 1 consecutive

@@ -34,6 +34,7 @@ CHOICES = {
     "learner": ("ppo", "wm"),
     "wm.optimizer": ("adam", "muon"),
     "wm.expert_credit": ("blend", "regime"),
+    "wm.command_starts_from": ("command", "tracking", "tracking_reset"),
 }
 
 
@@ -362,6 +363,10 @@ class WMConfig:
     # state): -1 as they come; 0.5 fits the model on the command regimes' states as much as on
     # get-up ones, where uniform windows give it mostly lying and rising robots.
     command_model_share: float = -1.0
+    # What the command side of ``command_start_share`` draws from (`wm.start_kind`): "command" the
+    # tracking and transition regimes; "tracking" the tracking regime; "tracking_reset" the tracking
+    # regime of episodes begun by a tracking reset (no transition, nothing after a get-up).
+    command_starts_from: str = "command"
     # Which expert the imagined return's gradient trains (the MoE actor): "blend" (default) as the
     # gate blends them, so the motion expert also learns from get-up states in proportion to its
     # gate weight there; "regime": the privileged regime label routes it, the motion expert
@@ -529,6 +534,7 @@ def validate_config(cfg: TrainConfig) -> None:
             errs.append(f"learner=wm runs on one device (devices={cfg.devices})")
     values = {"env.physics_impl": cfg.env.physics_impl, "env.warp_graph_mode": cfg.env.warp_graph_mode,
               "learner": cfg.learner, "wm.optimizer": w.optimizer, "wm.expert_credit": w.expert_credit,
+              "wm.command_starts_from": w.command_starts_from,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
                                                       "transition_coef_on", "normalizer_from")}}

@@ -233,6 +233,17 @@ def pick_by_share(command, key, n: int, share: float):
     return jnp.concatenate([i_cmd, i_rec])
 
 
+def start_kind(state: dict, kind: str):
+    """Which compact states count as the command kind of `pick_by_share`: ``"command"`` the command
+    regimes (tracking, transition); ``"tracking"`` the tracking regime only; ``"tracking_reset"``
+    the tracking regime of episodes begun by a tracking reset (no state after a get-up)."""
+    check_choice("wm.command_starts_from", kind)
+    if kind == "command":
+        return state["regime"] != RECOVERY
+    tracking = state["regime"] == TRACKING
+    return tracking if kind == "tracking" else tracking & (state["start_library"] == 0)
+
+
 def make_optimizer(lr: float, max_grad_norm: float, kind: str = "adam") -> optax.GradientTransformation:
     """Gradient-norm clip then Adam, or Muon (``optax.contrib.muon``: Newton-Schulz orthogonalized
     momentum on 2-D weight matrices, Adam on biases, norms and scalars)."""
@@ -480,12 +491,14 @@ class WMTrainer:
         """``policy_batch`` buffer states, uniform over the written slots and envs; with
         ``wm.command_start_share`` s >= 0, the first round(s n) from the command regimes (tracking,
         transition) and the rest from recovery, each picked at random among `START_CANDIDATES` x n
-        uniform candidates (a kind with too few candidates is filled in by the other)."""
-        i, env = self._draw(buf, key, self.cfg.wm.policy_batch, self.cfg.wm.command_start_share, buf.count)
+        uniform candidates (a kind with too few candidates is filled in by the other);
+        ``wm.command_starts_from`` narrows what counts as a command start (`start_kind`)."""
+        i, env = self._draw(buf, key, self.cfg.wm.policy_batch, self.cfg.wm.command_start_share, buf.count,
+                            self.cfg.wm.command_starts_from)
         slot = chronological_slot(buf, i)
         return jax.tree.map(lambda x: x[slot, env], buf.items["state"])
 
-    def _draw(self, buf: Buffer, key, n: int, share: float, stop):
+    def _draw(self, buf: Buffer, key, n: int, share: float, stop, kind: str = "command"):
         """``n`` (chronological index in [0, stop), env) pairs, uniform; with ``share`` >= 0 picked by
         `pick_by_share` among `START_CANDIDATES` x n uniform candidates by the regime of the state
         there (the starts' and the model windows' one draw)."""
@@ -494,8 +507,8 @@ class WMTrainer:
         i = jax.random.randint(kt, (m,), 0, jnp.maximum(stop, 1))
         env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
         if share >= 0:
-            pick = pick_by_share(buf.items["state"]["regime"][chronological_slot(buf, i), env] != RECOVERY,
-                                 kc, n, share)
+            st = jax.tree.map(lambda x: x[chronological_slot(buf, i), env], buf.items["state"])
+            pick = pick_by_share(start_kind(st, kind), kc, n, share)
             i, env = i[pick], env[pick]
         return i, env
 
