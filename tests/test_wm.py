@@ -427,3 +427,35 @@ def test_expert_credit_by_regime_routes_each_experts_gradient():
         Cfg.validate_config(Cfg.make_config("moe", "smoke", ["learner=wm", "wm.expert_credit=gate"]))
     with pytest.raises(ValueError, match="wm.expert_credit=regime routes"):
         Cfg.validate_config(Cfg.make_config("mlp", "smoke", ["learner=wm", "wm.expert_credit=regime"]))
+
+
+def test_critic_fit_on_command_starts_only(wm_tiny):
+    """``wm.critic_from=command``: the critic is fit only on the rollouts imagined from command
+    starts; rollouts all from recovery starts leave it as it was, all from command starts fit it as
+    ``all`` does."""
+    import copy
+
+    cfg, tr = wm_tiny
+    ts = tr.init(warmup=False)
+    H, B, C = cfg.wm.horizon, cfg.wm.policy_batch, tr.env.layout.critic_size
+    rng = np.random.default_rng(0)
+    f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
+    traj = dict(reward=f(H, B), soft=jnp.ones((H, B)), hard_end=jnp.zeros((H, B)), timeout=jnp.zeros((H, B)),
+                next_value=f(H, B), critic_obs=f(H, B, C), weight=jnp.ones((H, B)))
+
+    def fitted(critic_from, command):
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, [f"wm.critic_from={critic_from}"])
+        critic, _, m = jax.jit(t._fit_critic)(ts, dict(traj, start_command=jnp.full((B,), command)),
+                                              jax.random.PRNGKey(0))
+        return jax.tree.leaves(critic), float(m["loss"][0])
+
+    before = jax.tree.leaves(ts.params["critic"])
+    moved = lambda leaves: any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(leaves, before))
+    rec_only, loss = fitted("command", 0.0)
+    assert not moved(rec_only) and loss == 0.0
+    assert moved(fitted("all", 0.0)[0])
+    for a, b in zip(fitted("command", 1.0)[0], fitted("all", 1.0)[0]):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="wm.critic_from"):
+        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.critic_from=recovery"]))

@@ -35,6 +35,7 @@ CHOICES = {
     "wm.optimizer": ("adam", "muon"),
     "wm.expert_credit": ("blend", "regime"),
     "wm.command_starts_from": ("command", "tracking", "tracking_reset"),
+    "wm.critic_from": ("all", "command"),
 }
 
 
@@ -367,6 +368,10 @@ class WMConfig:
     # tracking and transition regimes; "tracking" the tracking regime; "tracking_reset" the tracking
     # regime of episodes begun by a tracking reset (no transition, nothing after a get-up).
     command_starts_from: str = "command"
+    # The imagined rollouts the critic is fit on: "all", or "command" (only those from command-regime
+    # starts; a diagnostic of whether one critic for both regimes' values holds tracking back: the
+    # recovery starts then bootstrap from values never fit there).
+    critic_from: str = "all"
     # Which expert the imagined return's gradient trains (the MoE actor): "blend" (default) as the
     # gate blends them, so the motion expert also learns from get-up states in proportion to its
     # gate weight there; "regime": the privileged regime label routes it, the motion expert
@@ -534,7 +539,7 @@ def validate_config(cfg: TrainConfig) -> None:
             errs.append(f"learner=wm runs on one device (devices={cfg.devices})")
     values = {"env.physics_impl": cfg.env.physics_impl, "env.warp_graph_mode": cfg.env.warp_graph_mode,
               "learner": cfg.learner, "wm.optimizer": w.optimizer, "wm.expert_credit": w.expert_credit,
-              "wm.command_starts_from": w.command_starts_from,
+              "wm.command_starts_from": w.command_starts_from, "wm.critic_from": w.critic_from,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
                                                       "transition_coef_on", "normalizer_from")}}

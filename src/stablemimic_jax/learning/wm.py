@@ -22,7 +22,8 @@ One iteration (``WMTrainer``; ``config.WMConfig`` holds every number), one compi
                      (`terminations.soft_survival`), the critic bootstrapping at the horizon
                      (SHAC); the gate losses of PPO (`losses.gate_losses`) on the imagined
                      states with their regime labels;
-    ``_fit_critic``  **fit the critic** ``critic_fits`` times on the imagined TD(lambda) targets;
+    ``_fit_critic``  **fit the critic** ``critic_fits`` times on the imagined TD(lambda) targets
+                     (``wm.critic_from="command"``: only those of rollouts from command starts);
     EMA              ``params["actor"]`` is the EMA (``wm.ema``) of the online actor: the policy
                      evaluated and exported (export / evaluate / render read ``params`` as for PPO);
     ``_guard``       a non-finite update is skipped (state kept), as PPO's.
@@ -565,6 +566,7 @@ class WMTrainer:
 
         init = (states, jnp.ones(B), jnp.ones(()), jnp.zeros(B))
         (last, weight, disc, ret), traj = jax.lax.scan(body, init, jax.random.split(kh, H))
+        traj = dict(traj, start_command=start_kind(starts, "command").astype(jnp.float32))  # (B,)
         ret = ret + disc * weight * traj["next_value"][-1]
         ends = jnp.maximum(traj["hard_end"], traj["timeout"])
         gate_loss, g = gate_losses(traj["gate"], traj["gate_target"], traj["regime"], ends, traj["is_transition"],
@@ -602,6 +604,8 @@ class WMTrainer:
         targets = self._lambda_targets(traj)
         obs = jax.lax.stop_gradient(traj["critic_obs"])
         weight = jax.lax.stop_gradient(traj["weight"])
+        if cfg.wm.critic_from == "command":  # fit only on the rollouts imagined from command starts
+            weight = weight * traj["start_command"][None]
 
         def loss_fn(critic):
             v = self.networks.critic_apply({"critic": critic}, N.normalize(obs, ts.normalizer["critic"],
