@@ -459,3 +459,27 @@ def test_critic_fit_on_command_starts_only(wm_tiny):
         assert np.array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="wm.critic_from"):
         Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.critic_from=recovery"]))
+
+
+def test_recovery_objective_weight_scales_the_recovery_starts_returns(wm_tiny):
+    """``wm.recovery_objective_weight``: the policy objective is minus the mean of each start's
+    imagined return, a recovery start's times the weight (0: tracking starts alone set it)."""
+    import copy
+
+    from stablemimic_jax.envs.regimes import RECOVERY, TRACKING
+
+    cfg, tr = wm_tiny
+    ts = tr.init(warmup=False)
+    starts = jax.tree.map(lambda x: x[: cfg.wm.policy_batch], W.compact_state(ts.env_state))
+    command = np.arange(cfg.wm.policy_batch) % 2 == 0
+    starts["regime"] = jnp.where(jnp.asarray(command), TRACKING, RECOVERY).astype(jnp.int32)
+    for weight in (0.0, 1.0):
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, [f"wm.recovery_objective_weight={weight}"])
+        _, aux = jax.jit(t.imagine)(ts.actor, ts.params, ts.model, ts, starts, jax.random.PRNGKey(1))
+        ret = np.asarray(aux["ret"])
+        assert np.all(np.isfinite(ret)) and np.any(ret[~command] != 0.0)
+        want = -np.mean(np.where(command, 1.0, weight) * ret) / cfg.wm.horizon
+        np.testing.assert_allclose(float(aux["objective"]), want, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="wm.recovery_objective_weight"):
+        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.recovery_objective_weight=-1"]))

@@ -372,6 +372,11 @@ class WMConfig:
     # starts; a diagnostic of whether one critic for both regimes' values holds tracking back: the
     # recovery starts then bootstrap from values never fit there).
     critic_from: str = "all"
+    # Weight of a recovery start's imagined return in the policy objective (command starts: 1).
+    # Get-up returns are larger (2.5 x the kernel, no soft termination) and their gradients 3-4x
+    # the tracking ones on CPU; < 1 keeps them from setting the actor's step. The gate losses are
+    # unweighted.
+    recovery_objective_weight: float = 1.0
     # Which expert the imagined return's gradient trains (the MoE actor): "blend" (default) as the
     # gate blends them, so the motion expert also learns from get-up states in proportion to its
     # gate weight there; "regime": the privileged regime label routes it, the motion expert
@@ -515,6 +520,8 @@ def validate_config(cfg: TrainConfig) -> None:
             errs.append(f"wm.{name} must be > 0, got {getattr(w, name)}")
     if not 0.0 <= w.ema < 1.0:
         errs.append(f"wm.ema must be in [0, 1), got {w.ema}")
+    if w.recovery_objective_weight < 0.0:
+        errs.append(f"wm.recovery_objective_weight must be >= 0, got {w.recovery_objective_weight}")
     if w.action_noise < 0.0:
         errs.append(f"wm.action_noise must be >= 0, got {w.action_noise}")
     if cfg.learner == "wm" and w.expert_credit == "regime" and cfg.actor != "moe":

@@ -545,7 +545,7 @@ class WMTrainer:
     def imagine(self, actor_params, params, model, ts, starts: dict, key):
         """``horizon`` imagined steps from ``starts`` (compact states, batch-leading). Returns the
         policy loss (the negative discounted soft-survival return with the critic's horizon value,
-        per step, plus the gate losses) and the trajectory (time-major) for the critic and logs."""
+        per step, a recovery start's weighted by ``wm.recovery_objective_weight``, plus the gate losses) and the trajectory (time-major) for the critic and logs."""
         cfg, w = self.cfg, self.cfg.wm
         B, H, gamma = w.policy_batch, w.horizon, cfg.ppo.gamma
         k0, kh = jax.random.split(key)
@@ -571,7 +571,9 @@ class WMTrainer:
         ends = jnp.maximum(traj["hard_end"], traj["timeout"])
         gate_loss, g = gate_losses(traj["gate"], traj["gate_target"], traj["regime"], ends, traj["is_transition"],
                                    self.loss_config)
-        objective = -jnp.mean(ret) / H
+        # each start's return, a recovery start's weighted by ``wm.recovery_objective_weight``
+        start_weight = jnp.where(traj["start_command"] > 0, 1.0, w.recovery_objective_weight)
+        objective = -jnp.mean(start_weight * ret) / H
         return objective + gate_loss, dict(traj=traj, ret=ret, final_weight=weight, gate=g, objective=objective)
 
     def _policy_step(self, ts: WMTrainingState, key):
