@@ -483,3 +483,32 @@ def test_recovery_objective_weight_scales_the_recovery_starts_returns(wm_tiny):
         np.testing.assert_allclose(float(aux["objective"]), want, rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match="wm.recovery_objective_weight"):
         Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.recovery_objective_weight=-1"]))
+
+
+def test_ablation_table_means_per_iteration_window(tmp_path, capsys):
+    """``experiments.ablation_table``: per run the metric's mean over each iteration window (NaN
+    rows skipped, ``-`` for an empty window) and the median of another metric, from plain and
+    gzip CSVs; a file that is not a metrics CSV is one ``error:`` line."""
+    import csv
+    import gzip
+
+    from experiments import ablation_table as AT
+
+    rows = [dict(iteration=i, **{"episode/length_tracking": ("nan" if i == 2 else i), "g": 10 * i}) for i in range(1, 7)]
+    with gzip.open(tmp_path / "a_metrics.csv.gz", "wt", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with open(tmp_path / "b.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows[:3])
+    assert AT.main([str(tmp_path / "a_metrics.csv.gz"), str(tmp_path / "b.csv"), "--window", "3", "--windows", "3",
+                    "--median", "g", "--out", str(tmp_path / "c.png")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[2] == "| a | 6 | 2, 5, - | 35 |"  # (1 + 3) / 2, (4 + 5 + 6) / 3; median of 10..60
+    assert lines[3] == "| b | 3 | 2, -, - | 20 |"
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+    (tmp_path / "x.csv").write_text("a,b\n1,2\n")
+    assert AT.main([str(tmp_path / "x.csv")]) == 2
+    assert "error:" in capsys.readouterr().err
