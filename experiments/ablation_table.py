@@ -84,11 +84,12 @@ def plot(paths, labels, metric: str, out: Path, xmax: int) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 5))
-    for path, label in zip(paths, labels):
+    colors = plt.cm.tab10.colors if len(paths) <= 10 else plt.cm.tab20.colors
+    for i, (path, label) in enumerate(zip(paths, labels)):
         pts = [(int(r["iteration"]), float(r[metric])) for r in read_rows(path)
                if r.get(metric) not in ("", None) and math.isfinite(float(r[metric]))]
         ys = [sum(p[1] for p in pts[max(0, i - 39): i + 1]) / len(pts[max(0, i - 39): i + 1]) for i in range(len(pts))]
-        ax.plot([p[0] for p in pts], ys, lw=1.6, label=label)
+        ax.plot([p[0] for p in pts], ys, lw=1.6, label=label, color=colors[i % len(colors)])
     ax.set_xlim(0, xmax)
     ax.set_xlabel("iteration")
     ax.set_ylabel(f"{metric}, running mean of 40 rows")
