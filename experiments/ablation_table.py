@@ -62,12 +62,12 @@ def label_of(path: Path) -> str:
     return name.removesuffix("_metrics")
 
 
-def table(paths, labels, metric: str, medians, window: int, windows: int) -> str:
+def table(runs, labels, metric: str, medians, window: int, windows: int) -> str:
+    """``runs``: the rows of each run (`read_rows`)."""
     fmt = lambda x: "-" if not math.isfinite(x) else f"{x:.3g}"
     head = f"| run | iterations | {metric} per {window} iterations |" + "".join(f" median {m} |" for m in medians)
     lines = [head, "|" + "---|" * (3 + len(medians))]
-    for path, label in zip(paths, labels):
-        rows = read_rows(path)
+    for rows, label in zip(runs, labels):
         means = window_means(rows, metric, window, windows)
         meds = []
         for m in medians:
@@ -78,16 +78,22 @@ def table(paths, labels, metric: str, medians, window: int, windows: int) -> str
     return "\n".join(lines)
 
 
-def plot(paths, labels, metric: str, out: Path, xmax: int) -> None:
+def plot(runs, labels, metric: str, out: Path, xmax: int) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 5))
-    colors = plt.cm.tab10.colors if len(paths) <= 10 else plt.cm.tab20.colors
-    for i, (path, label) in enumerate(zip(paths, labels)):
-        pts = [(int(r["iteration"]), float(r[metric])) for r in read_rows(path)
-               if r.get(metric) not in ("", None) and math.isfinite(float(r[metric]))]
+    colors = plt.cm.tab10.colors if len(runs) <= 10 else plt.cm.tab20.colors
+    for i, (rows, label) in enumerate(zip(runs, labels)):
+        pts = []
+        for r in rows:
+            try:
+                it, v = int(r["iteration"]), float(r.get(metric) or "nan")
+            except ValueError:
+                continue
+            if math.isfinite(v):
+                pts.append((it, v))
         ys = [sum(p[1] for p in pts[max(0, i - 39): i + 1]) / len(pts[max(0, i - 39): i + 1]) for i in range(len(pts))]
         ax.plot([p[0] for p in pts], ys, lw=1.6, label=label, color=colors[i % len(colors)])
     ax.set_xlim(0, xmax)
@@ -116,13 +122,23 @@ def main(argv=None) -> int:
     if a.window < 1 or a.windows < 1:
         print("error: --window and --windows must be >= 1", file=sys.stderr)
         return 2
-    try:
-        print(table(a.runs, labels, a.metric, a.median, a.window, a.windows))
-        if a.out:
-            plot(a.runs, labels, a.metric, a.out, a.window * (a.windows + 2))
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    runs = []
+    for path in a.runs:  # every file read before anything is printed
+        try:
+            runs.append(read_rows(path))
+        except (FileNotFoundError, ValueError) as e:  # the message names the file
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except (OSError, EOFError, csv.Error, UnicodeDecodeError) as e:  # not gzip, truncated, unreadable
+            print(f"error: {path}: {e}", file=sys.stderr)
+            return 2
+    print(table(runs, labels, a.metric, a.median, a.window, a.windows))
+    if a.out:
+        try:
+            plot(runs, labels, a.metric, a.out, a.window * (a.windows + 2))
+        except (OSError, ImportError) as e:
+            print(f"error: --out {a.out}: {e}", file=sys.stderr)
+            return 2
     return 0
 
 

@@ -348,25 +348,34 @@ def test_command_starts_narrowed_by_kind(wm_tiny):
     cfg, tr = wm_tiny
     slots, envs, n = 64, cfg.ppo.num_envs, cfg.wm.policy_batch * 8
     rng = np.random.default_rng(3)
-    regime = rng.choice([TRACKING, TRANSITION, RECOVERY], size=(slots, envs), p=[0.3, 0.2, 0.5])
+    regime = rng.choice([TRACKING, TRANSITION, RECOVERY], size=(slots, envs), p=[0.6, 0.2, 0.2])
     lib = rng.integers(0, 2, size=(slots, envs))
     buf = W.Buffer(items={"state": {"regime": jnp.asarray(regime, jnp.int32), "start_library": jnp.asarray(lib, jnp.int32)}},
                    ptr=jnp.asarray(0, jnp.int32), count=jnp.asarray(slots, jnp.int32))
     got = {}
     for kind in ("command", "tracking", "tracking_reset"):
-        t = copy.copy(tr)
-        t.cfg = Cfg.apply_overrides(cfg, [f"wm.policy_batch={n}", "wm.command_start_share=1",
-                                          f"wm.command_starts_from={kind}"])
-        s = jax.jit(t._sample_starts)(buf, jax.random.PRNGKey(0))
-        got[kind] = (np.asarray(s["regime"]), np.asarray(s["start_library"]))
-    reg, _ = got["command"]
+        for share in (1.0, 0.5):
+            t = copy.copy(tr)
+            t.cfg = Cfg.apply_overrides(cfg, [f"wm.policy_batch={n}", f"wm.command_start_share={share}",
+                                              f"wm.command_starts_from={kind}"])
+            s = jax.jit(t._sample_starts)(buf, jax.random.PRNGKey(0))
+            got[kind, share] = (np.asarray(s["regime"]), np.asarray(s["start_library"]))
+    reg, _ = got["command", 1.0]
     assert np.all(reg != RECOVERY) and np.any(reg == TRANSITION)
-    reg, _ = got["tracking"]
+    reg, _ = got["tracking", 1.0]
     assert np.all(reg == TRACKING)
-    reg, lib = got["tracking_reset"]
+    reg, lib = got["tracking_reset", 1.0]
     assert np.all(reg == TRACKING) and np.all(lib == 0)
+    for kind in ("command", "tracking", "tracking_reset"):  # share 0.5: the other half is recovery states only
+        assert np.all(got[kind, 0.5][0][n // 2:] == RECOVERY), kind
+    assert np.all(got["command", 0.5][0][: n // 2] != RECOVERY)
+    assert np.all(got["tracking", 0.5][0][: n // 2] == TRACKING)
+    reg, lib = got["tracking_reset", 0.5]
+    assert np.all(reg[: n // 2] == TRACKING) and np.all(lib[: n // 2] == 0)
     with pytest.raises(ValueError, match="wm.command_starts_from"):
         Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_starts_from=dance"]))
+    with pytest.raises(ValueError, match="wm.command_starts_from=tracking narrows"):
+        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.command_starts_from=tracking", "wm.command_start_share=-1"]))
 
 
 def test_model_windows_balanced_by_regime(wm_tiny):
@@ -481,8 +490,9 @@ def test_recovery_objective_weight_scales_the_recovery_starts_returns(wm_tiny):
         assert np.all(np.isfinite(ret)) and np.any(ret[~command] != 0.0)
         want = -np.mean(np.where(command, 1.0, weight) * ret) / cfg.wm.horizon
         np.testing.assert_allclose(float(aux["objective"]), want, rtol=1e-5, atol=1e-7)
-    with pytest.raises(ValueError, match="wm.recovery_objective_weight"):
-        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.recovery_objective_weight=-1"]))
+    for bad in ("-1", "nan"):
+        with pytest.raises(ValueError, match="wm.recovery_objective_weight"):
+            Cfg.validate_config(Cfg.apply_overrides(cfg, [f"wm.recovery_objective_weight={bad}"]))
 
 
 def test_ablation_table_means_per_iteration_window(tmp_path, capsys):
@@ -510,5 +520,8 @@ def test_ablation_table_means_per_iteration_window(tmp_path, capsys):
     assert lines[3] == "| b | 3 | 2, -, - | 20 |"
     assert (tmp_path / "c.png").stat().st_size > 10_000
     (tmp_path / "x.csv").write_text("a,b\n1,2\n")
-    assert AT.main([str(tmp_path / "x.csv")]) == 2
-    assert "error:" in capsys.readouterr().err
+    (tmp_path / "y.csv.gz").write_text("not gzip")
+    for bad in ("x.csv", "y.csv.gz", "none.csv"):
+        assert AT.main([str(tmp_path / "a_metrics.csv.gz"), str(tmp_path / bad)]) == 2
+        out, err = capsys.readouterr()
+        assert out == "" and err.startswith("error: ") and bad in err and len(err.splitlines()) == 1, err

@@ -366,7 +366,8 @@ class WMConfig:
     command_model_share: float = -1.0
     # What the command side of ``command_start_share`` draws from (`wm.start_kind`): "command" the
     # tracking and transition regimes; "tracking" the tracking regime; "tracking_reset" the tracking
-    # regime of episodes begun by a tracking reset (no transition, nothing after a get-up).
+    # regime of episodes begun by a tracking reset (no transition, nothing after a get-up). The rest
+    # of the starts stay recovery states (the excluded ones only fill in when a kind runs short).
     command_starts_from: str = "command"
     # The imagined rollouts the critic is fit on: "all", or "command" (only those from command-regime
     # starts; a diagnostic of whether one critic for both regimes' values holds tracking back: the
@@ -520,8 +521,11 @@ def validate_config(cfg: TrainConfig) -> None:
             errs.append(f"wm.{name} must be > 0, got {getattr(w, name)}")
     if not 0.0 <= w.ema < 1.0:
         errs.append(f"wm.ema must be in [0, 1), got {w.ema}")
-    if w.recovery_objective_weight < 0.0:
-        errs.append(f"wm.recovery_objective_weight must be >= 0, got {w.recovery_objective_weight}")
+    if not 0.0 <= w.recovery_objective_weight < float("inf"):
+        errs.append(f"wm.recovery_objective_weight must be finite and >= 0, got {w.recovery_objective_weight}")
+    if w.command_starts_from != "command" and w.command_start_share < 0.0:
+        errs.append(f"wm.command_starts_from={w.command_starts_from} narrows the command side of "
+                    "wm.command_start_share; set that to a share in [0, 1] (it is -1: starts as they come)")
     if w.action_noise < 0.0:
         errs.append(f"wm.action_noise must be >= 0, got {w.action_noise}")
     if cfg.learner == "wm" and w.expert_credit == "regime" and cfg.actor != "moe":

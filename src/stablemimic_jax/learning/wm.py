@@ -222,15 +222,17 @@ def credit_by_regime(gate_weights, expert_means, motion):
             + gate_weights[..., N.GATE_RECOVERY:N.GATE_RECOVERY + 1] * mu_r)
 
 
-def pick_by_share(command, key, n: int, share: float):
-    """Indices of ``n`` of the candidates (``command``: (m,) bool, the candidate is in a command
-    regime), round(share n) command ones first, then the rest; each a random pick of its kind
-    without repeats, a kind with too few candidates filled in by new ones of the other."""
+def pick_by_share(command, key, n: int, share: float, other=None):
+    """Indices of ``n`` of the candidates (``command``: (m,) bool, the candidate is of the command
+    kind), round(share n) command ones first, then the rest from ``other`` ((m,) bool, disjoint;
+    default: every candidate not of the command kind); each a random pick of its kind without
+    repeats, a kind with too few candidates filled in by new ones of the others."""
     command = command.astype(jnp.float32)
+    other = 1.0 - command if other is None else other.astype(jnp.float32)
     u = jax.random.uniform(key, command.shape)  # score > 1 for the wanted kind: top-k is a random pick of it
     n_cmd = int(round(share * n))
     _, i_cmd = jax.lax.top_k(command + u, n_cmd)
-    _, i_rec = jax.lax.top_k((1.0 - command + u).at[i_cmd].set(-jnp.inf), n - n_cmd)  # no repeats
+    _, i_rec = jax.lax.top_k((other + u).at[i_cmd].set(-jnp.inf), n - n_cmd)  # no repeats
     return jnp.concatenate([i_cmd, i_rec])
 
 
@@ -493,7 +495,8 @@ class WMTrainer:
         ``wm.command_start_share`` s >= 0, the first round(s n) from the command regimes (tracking,
         transition) and the rest from recovery, each picked at random among `START_CANDIDATES` x n
         uniform candidates (a kind with too few candidates is filled in by the other);
-        ``wm.command_starts_from`` narrows what counts as a command start (`start_kind`)."""
+        ``wm.command_starts_from`` narrows what counts as a command start (`start_kind`); the rest
+        stay recovery states, the command-regime states it excludes are drawn only as a fill-in."""
         i, env = self._draw(buf, key, self.cfg.wm.policy_batch, self.cfg.wm.command_start_share, buf.count,
                             self.cfg.wm.command_starts_from)
         slot = chronological_slot(buf, i)
@@ -509,7 +512,8 @@ class WMTrainer:
         env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
         if share >= 0:
             st = jax.tree.map(lambda x: x[chronological_slot(buf, i), env], buf.items["state"])
-            pick = pick_by_share(start_kind(st, kind), kc, n, share)
+            # the rest are recovery states: a narrowed command kind leaves its excluded states out
+            pick = pick_by_share(start_kind(st, kind), kc, n, share, other=st["regime"] == RECOVERY)
             i, env = i[pick], env[pick]
         return i, env
 
