@@ -36,16 +36,21 @@ def read_rows(path: Path) -> list[dict]:
     return rows
 
 
-def _values(rows, key: str, lo: int, hi: int) -> list[float]:
+def points(rows, key: str) -> list[tuple[int, float]]:
+    """(iteration, value) of the rows with a finite ``key`` (empty and non-numeric cells skipped)."""
     out = []
     for r in rows:
         try:
             it, v = int(r["iteration"]), float(r.get(key) or "nan")
         except ValueError:
             continue
-        if lo <= it <= hi and math.isfinite(v):
-            out.append(v)
+        if math.isfinite(v):
+            out.append((it, v))
     return out
+
+
+def _values(rows, key: str, lo: int, hi: int) -> list[float]:
+    return [v for it, v in points(rows, key) if lo <= it <= hi]
 
 
 def window_means(rows, key: str, window: int, windows: int) -> list[float]:
@@ -86,15 +91,8 @@ def plot(runs, labels, metric: str, out: Path, xmax: int) -> None:
     fig, ax = plt.subplots(figsize=(9, 5))
     colors = plt.cm.tab10.colors if len(runs) <= 10 else plt.cm.tab20.colors
     for i, (rows, label) in enumerate(zip(runs, labels)):
-        pts = []
-        for r in rows:
-            try:
-                it, v = int(r["iteration"]), float(r.get(metric) or "nan")
-            except ValueError:
-                continue
-            if math.isfinite(v):
-                pts.append((it, v))
-        ys = [sum(p[1] for p in pts[max(0, i - 39): i + 1]) / len(pts[max(0, i - 39): i + 1]) for i in range(len(pts))]
+        pts = points(rows, metric)
+        ys = [sum(p[1] for p in pts[max(0, j - 39): j + 1]) / len(pts[max(0, j - 39): j + 1]) for j in range(len(pts))]
         ax.plot([p[0] for p in pts], ys, lw=1.6, label=label, color=colors[i % len(colors)])
     ax.set_xlim(0, xmax)
     ax.set_xlabel("iteration")
