@@ -511,7 +511,8 @@ class WMTrainer:
         i = jax.random.randint(kt, (m,), 0, jnp.maximum(stop, 1))
         env = jax.random.randint(ke, (m,), 0, self.cfg.ppo.num_envs)
         if share >= 0:
-            st = jax.tree.map(lambda x: x[chronological_slot(buf, i), env], buf.items["state"])
+            slot = chronological_slot(buf, i)  # only the fields `start_kind` reads, not whole states
+            st = {k: v[slot, env] for k, v in buf.items["state"].items() if k in ("regime", "start_library")}
             # the rest are recovery states: a narrowed command kind leaves its excluded states out
             pick = pick_by_share(start_kind(st, kind), kc, n, share, other=st["regime"] == RECOVERY)
             i, env = i[pick], env[pick]
@@ -549,7 +550,8 @@ class WMTrainer:
     def imagine(self, actor_params, params, model, ts, starts: dict, key):
         """``horizon`` imagined steps from ``starts`` (compact states, batch-leading). Returns the
         policy loss (the negative discounted soft-survival return with the critic's horizon value,
-        per step, a recovery start's weighted by ``wm.recovery_objective_weight``, plus the gate losses) and the trajectory (time-major) for the critic and logs."""
+        per step, a recovery start's weighted by ``wm.recovery_objective_weight``, plus the gate
+        losses) and the trajectory (time-major) for the critic and logs."""
         cfg, w = self.cfg, self.cfg.wm
         B, H, gamma = w.policy_batch, w.horizon, cfg.ppo.gamma
         k0, kh = jax.random.split(key)
