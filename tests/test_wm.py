@@ -495,6 +495,60 @@ def test_recovery_objective_weight_scales_the_recovery_starts_returns(wm_tiny):
             Cfg.validate_config(Cfg.apply_overrides(cfg, [f"wm.recovery_objective_weight={bad}"]))
 
 
+def test_policy_optimizer_clips_elementwise_and_imagination_noise_is_its_own(wm_tiny):
+    """XMimic's policy optimizer: the global-norm clip, then ``wm.policy_clip_value`` elementwise,
+    then Adam with ``wm.policy_b2``; ``wm.imagine_noise`` sets the imagined actions' noise apart from
+    the collection's (0: the first imagined action is the policy mean, whatever the key)."""
+    import copy
+
+    g = {"w": jnp.asarray([3.0, -0.05, 0.5])}
+    params = {"w": jnp.zeros(3)}
+    for opt in (W.make_optimizer(1.0, 1.0), W.make_optimizer(1.0, 1.0, "adam", 0.95, 0.1),
+                W.make_optimizer(1.0, 1.0, "muon", 0.95, 0.1)):
+        upd, _ = opt.update(g, opt.init(params), params)
+        assert np.all(np.isfinite(np.asarray(upd["w"])))
+    # two steps of the clipped optimizer are Adam's steps on the clipped gradients
+    gs = [{"w": jnp.asarray([3.0, -0.05, 0.5])}, {"w": jnp.asarray([0.5, 0.05, -3.0])}]
+    opt, ref = W.make_optimizer(1.0, 100.0, "adam", 0.999, 0.1), optax.adam(1.0)
+    st, st_ref = opt.init(params), ref.init(params)
+    for gi in gs:
+        upd, st = opt.update(gi, st, params)
+        want, st_ref = ref.update(jax.tree.map(lambda x: jnp.clip(x, -0.1, 0.1), gi), st_ref, params)
+        np.testing.assert_allclose(np.asarray(upd["w"]), np.asarray(want["w"]), rtol=1e-6)
+    unclipped = W.make_optimizer(1.0, 100.0)
+    st = unclipped.init(params)
+    for gi in gs:
+        plain, st = unclipped.update(gi, st, params)
+    assert not np.allclose(np.asarray(plain["w"]), np.asarray(upd["w"]))
+    # Adam's second update differs between b2 = 0.999 and 0.95 on a changed gradient
+    outs = []
+    for b2 in (0.999, 0.95):
+        opt = W.make_optimizer(1.0, 100.0, "adam", b2)
+        st = opt.init(params)
+        _, st = opt.update(g, st, params)
+        upd, _ = opt.update({"w": g["w"] * 0.1}, st, params)
+        outs.append(np.asarray(upd["w"]))
+    assert not np.allclose(outs[0], outs[1])
+
+    cfg, tr = wm_tiny
+    ts = tr.init(warmup=False)
+    starts = jax.tree.map(lambda x: x[: cfg.wm.policy_batch], W.compact_state(ts.env_state))
+    rate = {}  # the first imagined step's action-rate term: a function of the imagined action alone
+    for noise in ("0", "-1"):
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, [f"wm.imagine_noise={noise}"])
+        t.imagine_noise = W.WMTrainer.imagine_noise_of(t.cfg)
+        imagine = jax.jit(t.imagine)
+        rate[noise] = [np.asarray(imagine(ts.actor, ts.params, ts.model, ts, starts, jax.random.PRNGKey(k))[1]
+                                  ["traj"]["terms"]["action_rate"][0]) for k in (1, 2)]
+    np.testing.assert_allclose(rate["0"][0], rate["0"][1], rtol=1e-6)
+    assert not np.allclose(rate["-1"][0], rate["-1"][1])
+    assert W.WMTrainer.imagine_noise_of(cfg) == cfg.wm.action_noise
+    for bad in ("wm.imagine_noise=-0.5", "wm.policy_b2=1", "wm.policy_clip_value=-1"):
+        with pytest.raises(ValueError, match=bad.split("=")[0]):
+            Cfg.validate_config(Cfg.apply_overrides(cfg, [bad]))
+
+
 def test_ablation_table_means_per_iteration_window(tmp_path, capsys):
     """``experiments.ablation_table``: per run the metric's mean over each iteration window (NaN
     rows skipped, ``-`` for an empty window) and the median of another metric, from plain and

@@ -351,6 +351,9 @@ class WMConfig:
     critic_fits: int = 4
     critic_max_grad_norm: float = 1.0
     action_noise: float = 0.2         # std of the collection noise (action units), also in imagination
+    imagine_noise: float = -1.0       # std of the imagined actions' noise; -1: action_noise (XMimic: 0)
+    policy_b2: float = 0.999          # the policy optimizer's Adam second-moment decay (XMimic: 0.95)
+    policy_clip_value: float = 0.0    # > 0: elementwise clip of the policy gradient after the norm clip (XMimic: 0.1)
     survival_temperature: float = 0.1  # soft termination: sigmoid((thr - err) / (temperature * thr))
     ema: float = 0.995                # EMA of the actor params: the policy evaluated and exported
     optimizer: str = "adam"           # "adam", or "muon" (optax.contrib.muon on the hidden weight matrices)
@@ -528,6 +531,12 @@ def validate_config(cfg: TrainConfig) -> None:
                     "wm.command_start_share; set that to a share in [0, 1] (it is -1: starts as they come)")
     if w.action_noise < 0.0:
         errs.append(f"wm.action_noise must be >= 0, got {w.action_noise}")
+    if not (w.imagine_noise >= 0.0 or w.imagine_noise == -1.0):
+        errs.append(f"wm.imagine_noise must be >= 0 or -1 (the collection's action_noise), got {w.imagine_noise}")
+    if not 0.0 <= w.policy_b2 < 1.0:
+        errs.append(f"wm.policy_b2 must be in [0, 1), got {w.policy_b2}")
+    if not w.policy_clip_value >= 0.0:
+        errs.append(f"wm.policy_clip_value must be >= 0 (0: off), got {w.policy_clip_value}")
     if cfg.learner == "wm" and w.expert_credit == "regime" and cfg.actor != "moe":
         errs.append(f"wm.expert_credit=regime routes the MoE experts' gradients; actor {cfg.actor!r} has none "
                     "(use wm.expert_credit=blend)")

@@ -247,12 +247,16 @@ def start_kind(state: dict, kind: str):
     return tracking if kind == "tracking" else tracking & (state["start_library"] == 0)
 
 
-def make_optimizer(lr: float, max_grad_norm: float, kind: str = "adam") -> optax.GradientTransformation:
-    """Gradient-norm clip then Adam, or Muon (``optax.contrib.muon``: Newton-Schulz orthogonalized
-    momentum on 2-D weight matrices, Adam on biases, norms and scalars)."""
+def make_optimizer(lr: float, max_grad_norm: float, kind: str = "adam", b2: float = 0.999,
+                   clip_value: float = 0.0) -> optax.GradientTransformation:
+    """Gradient-norm clip, then (``clip_value`` > 0) an elementwise clip to +-clip_value, then Adam
+    with second-moment decay ``b2``, or Muon (``optax.contrib.muon``: Newton-Schulz orthogonalized
+    momentum on 2-D weight matrices, Adam with ``b2`` on biases, norms and scalars). XMimic's
+    policy optimizer is the global clip 1.0, the elementwise clip 0.1 and b2 = 0.95."""
     check_choice("wm.optimizer", kind)
-    inner = optax.adam(lr) if kind == "adam" else optax.contrib.muon(lr)
-    return optax.chain(optax.clip_by_global_norm(max_grad_norm), inner)
+    inner = optax.adam(lr, b2=b2) if kind == "adam" else optax.contrib.muon(lr, adam_b2=b2)
+    clip = [optax.clip(clip_value)] if clip_value > 0.0 else []
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), *clip, inner)
 
 
 def _stats(shape_or_dim) -> Any:
@@ -294,9 +298,12 @@ class WMTrainer:
         self.feature_dim = 1 + 3 + 3 + 3 + 3 * self.nj + self.context_dim
         self.change_dim = 3 + 3 + self.nj + self.nv
         self.slots = w.buffer_size // p.num_envs
-        self.opt = dict(actor=make_optimizer(w.policy_lr, w.policy_max_grad_norm, w.optimizer),
+        self.opt = dict(actor=make_optimizer(w.policy_lr, w.policy_max_grad_norm, w.optimizer, w.policy_b2,
+                                             w.policy_clip_value),
                         critic=make_optimizer(w.critic_lr, w.critic_max_grad_norm, w.optimizer),
                         model=make_optimizer(w.model_lr, w.model_max_grad_norm, w.optimizer))
+        # the imagined actions' noise std: wm.imagine_noise, or (-1) the collection's wm.action_noise
+        self.imagine_noise = self.imagine_noise_of(cfg)
         self._vreset = jax.vmap(env.reset, in_axes=(0, None))
         self._vstep = jax.vmap(env.step, in_axes=(0, 0, None, 0))
         self._init = Compiled(self._init_fn, (), "init")
@@ -518,6 +525,11 @@ class WMTrainer:
             i, env = i[pick], env[pick]
         return i, env
 
+    @staticmethod
+    def imagine_noise_of(cfg) -> float:
+        """The imagined actions' noise std: ``wm.imagine_noise``, or (-1) the collection's ``wm.action_noise``."""
+        return cfg.wm.action_noise if cfg.wm.imagine_noise < 0.0 else cfg.wm.imagine_noise
+
     def _imagined_step(self, actor_params, params, model, ts, state, key):
         """One imagined step of one env: actor -> world model -> `G1Env.successor` (the analytic
         reward) and the soft survival of the successor."""
@@ -527,7 +539,7 @@ class WMTrainer:
         if cfg.wm.expert_credit == "regime" and "expert_means" in aux:
             motion = ((state.regime != RECOVERY) | state.recovered_like).astype(jnp.float32)
             mean = credit_by_regime(aux["gate_weights"], aux["expert_means"], motion)
-        action = jnp.clip(mean + cfg.wm.action_noise * jax.random.normal(k_a, mean.shape),
+        action = jnp.clip(mean + self.imagine_noise * jax.random.normal(k_a, mean.shape),
                           -cfg.env.action_clip, cfg.env.action_clip)
         qpos, qvel = self.predict(model, ts.model_stats, state.data.qpos, state.data.qvel, action,
                                   self._context(state.rand))
