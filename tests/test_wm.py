@@ -41,7 +41,11 @@ def test_config_checks_the_world_model_numbers():
         Cfg.make_config("moe", "smoke", ["learner=dreamer"])
     with pytest.raises(ValueError, match="wm.optimizer"):
         Cfg.make_config("moe", "smoke", ["learner=wm", "wm.optimizer=sgd"])
-    cfg = Cfg.make_config("mlp", "smoke", TINY_WM)
+    for bad in ("1,2", "1,2,3,4,5,0"):
+        with pytest.raises(ValueError, match="wm.model_error_floors"):
+            Cfg.make_config("moe", "smoke", ["learner=wm", f"wm.model_error_floors={bad}"])
+    cfg = Cfg.make_config("mlp", "smoke", TINY_WM + ["wm.model_error_floors=3e-3,5e-3,3e-3,2e-2,5e-2,5e-2"])
+    assert cfg.wm.model_error_floors == (3e-3, 5e-3, 3e-3, 2e-2, 5e-2, 5e-2)
     assert Cfg.config_from_dict(Cfg.config_to_dict(cfg)) == cfg
     old = Cfg.config_to_dict(Cfg.make_config("moe", "smoke"))
     del old["learner"], old["wm"]  # a config.json from before the world-model learner
@@ -154,6 +158,20 @@ def test_world_model_fits_a_known_linear_system(wm_tiny):
     _, (_, err_cut, alive_cut) = tr.model_loss(params, stats, cut)
     assert float(jnp.sum(alive_cut[:, 0])) == 0.0 and float(jnp.sum(alive_cut[:, 1:])) == (Wn * (n - 1))
     np.testing.assert_allclose(err_cut[:, 1:], err[:, 1:], rtol=1e-6)
+    # wm.model_error_floors: a floor above every change std sets that group's scale (twice the
+    # floor, a quarter of the error); floors below every std change nothing
+    import copy
+    floor = W.error_floor((1.0, 2.0, 3.0, 4.0, 5.0, 6.0), nj, nv)
+    assert floor.shape == (tr.change_dim,) and float(floor[0]) == 1.0 and float(floor[-1]) == 6.0
+    assert float(floor[6 + nj]) == 4.0 and float(floor[6 + nj + 3]) == 5.0 and float(floor[6]) == 3.0
+    t = copy.copy(tr)
+    losses = []
+    for f in (1e3, 2e3, 1e-9):
+        t.error_floor = W.error_floor((f,) * 6, nj, nv)
+        losses.append(float(t.model_loss(params, stats, win)[0]))
+    np.testing.assert_allclose(losses[0], 4.0 * losses[1], rtol=1e-4)
+    np.testing.assert_allclose(losses[2], float(now), rtol=1e-6)
+    assert losses[0] < 1e-3 * float(now)
 
 
 def test_bptt_reduces_the_imagined_loss_on_a_toy_problem():

@@ -339,6 +339,10 @@ class WMConfig:
     iterations_per_call: int = 1
     model_hidden: tuple[int, ...] = (512, 512, 512)
     model_window: int = 8
+    # Floors of the model loss's per-dimension scales (each dimension's one-step change std), one per
+    # group of `wm.state_change`: root position, projected gravity, joint pos, root linear velocity,
+    # root angular velocity, joint vel; () keeps 1e-6 everywhere. XMimic's: 3e-3,5e-3,3e-3,2e-2,5e-2,5e-2.
+    model_error_floors: tuple[float, ...] = ()
     model_fits: int = 4
     model_batch: int = 4096
     model_lr: float = 3e-4
@@ -544,6 +548,10 @@ def validate_config(cfg: TrainConfig) -> None:
         v = getattr(w, name)
         if not (v == -1.0 or 0.0 <= v <= 1.0):
             errs.append(f"wm.{name} must be in [0, 1] or -1 (as in the buffer), got {v}")
+    if w.model_error_floors and (len(w.model_error_floors) != 6
+                                 or not all(math.isfinite(f) and f > 0.0 for f in w.model_error_floors)):
+        errs.append("wm.model_error_floors must be empty or 6 finite values > 0 (root position, projected "
+                    f"gravity, joint pos, root linear velocity, root angular velocity, joint vel), got {w.model_error_floors}")
     if not w.model_hidden or any(h < 1 for h in w.model_hidden):
         errs.append(f"wm.model_hidden must be one or more layer widths >= 1, got {w.model_hidden}")
     if cfg.learner == "wm" and p.num_envs >= 1:
@@ -669,9 +677,9 @@ def _parse(cur, raw, full):
             return float(raw)
         if isinstance(cur, tuple) and cur and all(isinstance(v, int) for v in cur):  # layer widths: any length
             return tuple(int(v) for v in raw.strip("()[]").split(",") if v.strip())
-        if isinstance(cur, tuple):
-            vals = tuple(float(v) for v in raw.strip("()").split(","))
-            if len(vals) != len(cur):
+        if isinstance(cur, tuple):  # a fixed-length float tuple; an empty default takes any length
+            vals = tuple(float(v) for v in raw.strip("()[]").split(",") if v.strip())
+            if cur and len(vals) != len(cur):
                 raise ValueError
             return vals
         if isinstance(cur, str):

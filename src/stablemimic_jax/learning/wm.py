@@ -45,6 +45,7 @@ from typing import Any, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -134,6 +135,14 @@ def state_change(qpos, qvel, qpos_n, qvel_n):
         qpos_n[..., 7:] - qpos[..., 7:],
         M.quat_rotate_inv(q, qvel_n[..., :3] - qvel[..., :3]),
         qvel_n[..., 3:6] - qvel[..., 3:6], qvel_n[..., 6:] - qvel[..., 6:]], axis=-1)
+
+
+def error_floor(floors: tuple[float, ...], nj: int, nv: int) -> jax.Array:
+    """The model loss's scale floor per `state_change` dimension from ``wm.model_error_floors`` (one
+    per group: root position 3, projected gravity 3, joint pos nj, root linear velocity 3, root
+    angular velocity 3, joint vel nv - 6); () gives 1e-6 everywhere."""
+    sizes = (3, 3, nj, 3, 3, nv - 6)
+    return jnp.asarray(np.repeat(np.asarray(floors or (1e-6,) * len(sizes), np.float32), sizes))
 
 
 def state_error(ref_qpos, ref_qvel, qpos, qvel):
@@ -297,6 +306,7 @@ class WMTrainer:
         self.model_net = WorldModel(tuple(w.model_hidden), self.nv)
         self.feature_dim = 1 + 3 + 3 + 3 + 3 * self.nj + self.context_dim
         self.change_dim = 3 + 3 + self.nj + self.nv
+        self.error_floor = error_floor(w.model_error_floors, self.nj, self.nv)
         self.slots = w.buffer_size // p.num_envs
         self.opt = dict(actor=make_optimizer(w.policy_lr, w.policy_max_grad_norm, w.optimizer, w.policy_b2,
                                              w.policy_clip_value),
@@ -462,7 +472,7 @@ class WMTrainer:
         the real actions; the squared errors in units of each dimension's one-step change std,
         masked once an episode ended. Returns (loss, (per-step losses (W,), the squared errors
         (W, n), the live mask (W, n)))."""
-        scale = jnp.maximum(stats["change"].std, 1e-6)
+        scale = jnp.maximum(stats["change"].std, self.error_floor)
 
         def step(carry, xs):
             qpos, qvel, alive = carry
