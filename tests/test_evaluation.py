@@ -206,11 +206,12 @@ def _scaled_output(params, kind, factor):
     return a
 
 
-@pytest.mark.parametrize("kind,skip", [("moe", False), ("mlp", False), ("moe", True), ("mlp", True)])
+@pytest.mark.parametrize("kind,skip", [("moe", False), ("mlp", False), ("moe", True), ("mlp", True), ("moe", "lead")])
 def test_onnx_matches_jax_actor_with_clips(kind, skip, tmp_path):
     """ONNX (Clip after the normalization and after the blended mean) == the flax actor with the
     same clips == JaxPolicy; the inputs and outputs are chosen so that both clips bind. With the
-    reference skip (``ppo.reference_skip``) the graph adds it as the actor does."""
+    reference skip (``ppo.reference_skip``, and its lead ``ppo.reference_skip_lead``) the graph adds
+    it as the actor does."""
     import json
 
     import jax
@@ -224,9 +225,14 @@ def test_onnx_matches_jax_actor_with_clips(kind, skip, tmp_path):
     obs_clip, action_clip = 4.0, 2.5
     from stablemimic_jax.robots import g1
 
-    nets = N.make_networks(kind, gate_tau=tau, reference_skip=skip, robot=g1.SPEC)
+    nets = N.make_networks(kind, gate_tau=tau, reference_skip=bool(skip), robot=g1.SPEC,
+                           reference_skip_lead=0.02 if skip == "lead" else 0.0)
     params = _scaled_output(nets.init(jax.random.PRNGKey(7)), kind, 4000.0)  # policy heads start at gain 0.01
-    assert N.has_reference_skip(params["actor"]) == skip
+    assert N.has_reference_skip(params["actor"]) == bool(skip)
+    assert N.has_reference_skip_lead(params["actor"]) == (skip == "lead")
+    if skip == "lead":  # a velocity scale far from its init, so a graph without the lead term fails
+        rs = params["actor"]["reference_skip"]
+        params["actor"]["reference_skip"] = {**rs, "velocity_scale": rs["velocity_scale"] * 50.0}
     rng = np.random.default_rng(8)
     norm = N.init_normalizer_params()
     norm["actor"] = norm["actor"].replace(mean=jnp.asarray(rng.normal(size=N.ACTOR_OBS), jnp.float32),

@@ -289,29 +289,36 @@ def test_normalizer_from_command_steps_only() -> None:
         assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(none))
 
 
-@pytest.mark.parametrize("kind", ["moe", "mlp"])
-def test_reference_skip_makes_a_fresh_actor_replay_the_reference(kind):
+@pytest.mark.parametrize("kind,lead", [("moe", 0.0), ("mlp", 0.0), ("moe", 0.02)])
+def test_reference_skip_makes_a_fresh_actor_replay_the_reference(kind, lead):
     """``reference_skip``: the motion expert's (the MLP's) mean is the same network's plus
     ``(q_ref - q_default) / action_scale`` of the newest frame's command joint positions, so the
     joint target ``q_default + action_scale * mu`` is ``q_ref`` plus the network's own term; the
-    recovery expert is untouched; the normalizer leaves those entries raw (mean 0, std 1)."""
+    recovery expert is untouched; the normalizer leaves those entries raw (mean 0, std 1). With a
+    lead (``ppo.reference_skip_lead``) the target is ``q_ref + lead * qd_ref`` of the newest frame's
+    command joint velocities, left raw too."""
     from stablemimic_jax.robots import g1
 
-    with_skip = N.make_networks(kind, reference_skip=True, robot=g1.SPEC)
+    with_skip = N.make_networks(kind, reference_skip=True, robot=g1.SPEC, reference_skip_lead=lead)
     plain = N.make_networks(kind)
     params = with_skip.init(jax.random.PRNGKey(0))
     assert set(params["actor"]) - set(plain.init(jax.random.PRNGKey(0))["actor"]) == {"reference_skip"}
+    assert N.has_reference_skip_lead(params["actor"]) == (lead > 0)
     idx = np.asarray(N.reference_skip_indices())
     assert idx.tolist() == list(range(3 * N.FRAME, 3 * N.FRAME + N.ACTION))  # newest frame, ref joint pos
-    assert with_skip.raw_obs_indices == tuple(idx) and plain.raw_obs_indices == ()
+    vidx = np.asarray(N.reference_skip_velocity_indices())
+    assert vidx.tolist() == list(range(3 * N.FRAME + N.ACTION, 3 * N.FRAME + 2 * N.ACTION))  # its ref joint vel
+    raw = np.concatenate([idx, vidx]) if lead else idx
+    assert with_skip.raw_obs_indices == tuple(raw) and plain.raw_obs_indices == ()
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(5, N.ACTOR_OBS)).astype(np.float32)
     q_ref = g1.DEFAULT_JOINT_POS + rng.uniform(-0.5, 0.5, (5, N.ACTION)).astype(np.float32)
-    obs[:, idx] = q_ref
+    qd_ref = rng.uniform(-1.0, 1.0, (5, N.ACTION)).astype(np.float32)
+    obs[:, idx], obs[:, vidx] = q_ref, qd_ref
     m_skip, _, aux_skip = with_skip.actor_apply(params, jnp.asarray(obs))
     no_skip = {"actor": {k: v for k, v in params["actor"].items() if k != "reference_skip"}}
     m_plain, _, aux_plain = plain.actor_apply(no_skip, jnp.asarray(obs))
-    expected = (q_ref - g1.DEFAULT_JOINT_POS) / g1.ACTION_SCALE
+    expected = (q_ref + lead * qd_ref - g1.DEFAULT_JOINT_POS) / g1.ACTION_SCALE
     if kind == "moe":
         e_skip, e_plain = np.asarray(aux_skip["expert_means"]), np.asarray(aux_plain["expert_means"])
         np.testing.assert_allclose(e_skip[:, 0] - e_plain[:, 0], expected, rtol=1e-5, atol=1e-4)
@@ -321,6 +328,6 @@ def test_reference_skip_makes_a_fresh_actor_replay_the_reference(kind):
     norm = with_skip.update_normalizer(N.init_normalizer_params(), jnp.asarray(obs) * 3 + 1,
                                        jnp.zeros((5, N.CRITIC_OBS)))  # the trainers' call
     mean, std = np.asarray(norm["actor"].mean), np.asarray(norm["actor"].std)
-    assert np.all(mean[idx] == 0.0) and np.all(std[idx] == 1.0)
-    rest = np.setdiff1d(np.arange(N.ACTOR_OBS), idx)
+    assert np.all(mean[raw] == 0.0) and np.all(std[raw] == 1.0)
+    rest = np.setdiff1d(np.arange(N.ACTOR_OBS), raw)
     assert np.all(np.abs(mean[rest] - 1.0) < 5.0) and np.all(mean[rest] != 0.0)

@@ -41,6 +41,10 @@ def test_config_checks_the_world_model_numbers():
         Cfg.make_config("moe", "smoke", ["learner=dreamer"])
     with pytest.raises(ValueError, match="wm.optimizer"):
         Cfg.make_config("moe", "smoke", ["learner=wm", "wm.optimizer=sgd"])
+    with pytest.raises(ValueError, match="ppo.reference_skip_lead needs ppo.reference_skip"):
+        Cfg.make_config("moe", "smoke", ["learner=wm", "ppo.reference_skip_lead=0.02"])
+    with pytest.raises(ValueError, match="ppo.reference_skip_lead must be"):
+        Cfg.make_config("moe", "smoke", ["ppo.reference_skip=true", "ppo.reference_skip_lead=-0.02"])
     for bad in ("1,2", "1,2,3,4,5,0"):
         with pytest.raises(ValueError, match="wm.model_error_floors"):
             Cfg.make_config("moe", "smoke", ["learner=wm", f"wm.model_error_floors={bad}"])

@@ -271,6 +271,9 @@ class PPOConfig:
     # The actor's residual on the reference (learning/networks.py): the motion expert's joint
     # target starts at the command's joint positions. Off: the paper's actor (default pose + offset).
     reference_skip: bool = False
+    # Seconds the skip's target leads the reference along its joint velocities (q_ref + lead qd_ref;
+    # 0.02 = the control step: the next frame, as XMimic's skip); 0 the newest frame's q_ref.
+    reference_skip_lead: float = 0.0
     normalizer_std_eps: float = 1e-4  # added to the running variance (std >= 0.01, as rsl_rl's eps)
     normalizer_warmup: bool = True    # statistics from one rollout before the first update
     # Which steps the actor's observation statistics take: "all" (default), or "command": only
@@ -548,6 +551,10 @@ def validate_config(cfg: TrainConfig) -> None:
         v = getattr(w, name)
         if not (v == -1.0 or 0.0 <= v <= 1.0):
             errs.append(f"wm.{name} must be in [0, 1] or -1 (as in the buffer), got {v}")
+    if not (math.isfinite(p.reference_skip_lead) and p.reference_skip_lead >= 0.0):
+        errs.append(f"ppo.reference_skip_lead must be a finite number of seconds >= 0, got {p.reference_skip_lead}")
+    elif p.reference_skip_lead > 0.0 and not p.reference_skip:
+        errs.append("ppo.reference_skip_lead needs ppo.reference_skip=true (it leads the skip's target)")
     if w.model_error_floors and (len(w.model_error_floors) != 6
                                  or not all(math.isfinite(f) and f > 0.0 for f in w.model_error_floors)):
         errs.append("wm.model_error_floors must be empty or 6 finite values > 0 (root position, projected "

@@ -193,6 +193,12 @@ def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: floa
                  "reference_scaled")
         r = b.op("Add", [r, b.const("skip_offset", np.asarray(ap["reference_skip"]["offset"], np.float32)[None])],
                  "reference_action")
+        if N.has_reference_skip_lead(ap):  # + obs[velocity idx] * velocity_scale (ppo.reference_skip_lead)
+            v = b.op("Gather", [x, b.const("skip_vel_idx", np.asarray(N.reference_skip_velocity_indices(layout),
+                                                                       np.int64))], "reference_vel_obs", axis=1)
+            v = b.op("Mul", [v, b.const("skip_vel_scale", np.asarray(ap["reference_skip"]["velocity_scale"],
+                                                                    np.float32)[None])], "reference_lead")
+            r = b.op("Add", [r, v], "reference_action_led")
         return b.op("Add", [mu, r], "reference_skip")
 
     if kind == "mlp":
@@ -222,6 +228,7 @@ def build_onnx(params: Mapping[str, Any], normalizer: Any = None, gate_tau: floa
     model.ir_version = IR_VERSION
     helper.set_model_props(model, {"actor_kind": kind, "gate_tau": str(gate_tau), "obs_clip": str(obs_clip),
                                    "reference_skip": str(N.has_reference_skip(ap)).lower(),
+                                   "reference_skip_lead": str(N.has_reference_skip_lead(ap)).lower(),
                                    "action_clip": str(action_clip),
                                    "obs_layout": f"{layout.history} x [" + " | ".join(
                                        f"{g} {layout.group_size(g)}" + ("" if any(

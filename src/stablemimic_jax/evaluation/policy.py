@@ -81,7 +81,8 @@ class JaxPolicy:
         self.obs_clip, self.action_clip = float(obs_clip), float(action_clip)
         self.layout = layout
         nets = N.make_networks(self.kind, gate_tau=gate_tau, layout=layout,
-                               reference_skip=N.has_reference_skip(ap))  # its params come with it
+                               reference_skip=N.has_reference_skip(ap),  # its params come with it
+                               reference_skip_lead=float(N.has_reference_skip_lead(ap)))
         mean, std = normalizer_mean_std(normalizer, layout)
         mean, std = jnp.asarray(mean), jnp.asarray(std)
         actor = {"actor": ap}

@@ -38,6 +38,10 @@ default + action_scale * action): the skip is part of the actor (and of its ONNX
 per-joint affine ``q_ref * scale + offset`` (params ``reference_skip/{scale, offset}``, 2 x 29,
 initialized from the robot; trained with the rest). Those 29 observation entries enter unnormalized
 (`Networks.raw_obs_indices`: the normalizer keeps mean 0, std 1 there), so the actor reads radians.
+With a lead (``ppo.reference_skip_lead`` = L seconds > 0) the skip also adds ``qd_ref * velocity_scale``
+(the command's joint velocities of the newest frame, left raw too; ``velocity_scale`` initialized to
+L / action_scale), so a fresh actor's target is ``q_ref + L qd_ref``: with L = the control step,
+the next frame's reference, as XMimic's skip is.
 
 Action distribution: a diagonal Gaussian with the shared std, no tanh squashing (actions are
 joint-target offsets and the environment clips nothing).
@@ -135,27 +139,51 @@ def reference_skip_indices(layout: ObsLayout = LAYOUT) -> tuple[int, ...]:
     return tuple(range(start + sl.start, start + sl.stop))
 
 
+def reference_skip_velocity_indices(layout: ObsLayout = LAYOUT) -> tuple[int, ...]:
+    """Actor-obs indices of the command's joint velocities in the newest frame (the lead term of
+    the reference skip, left unnormalized when the lead is on)."""
+    sl = layout.frame_slice("ref_joint_vel")
+    start = (layout.history - 1) * layout.frame_size
+    return tuple(range(start + sl.start, start + sl.stop))
+
+
 class ReferenceSkip(nn.Module):
-    """``obs[index] * scale + offset``: with ``scale = 1 / action_scale`` and ``offset = -q_default
-    / action_scale`` (the robot's, ``init_values``), the action that makes the PD target the reference
-    joint position ``obs[index]``. Without ``init_values`` (an actor rebuilt to apply checkpointed params)
-    the params start at scale 1, offset 0."""
+    """``obs[index] * scale + offset`` (+ ``obs[velocity_index] * velocity_scale`` with a lead): with
+    ``scale = 1 / action_scale``, ``offset = -q_default / action_scale`` and ``velocity_scale =
+    lead / action_scale`` (the robot's, ``init_values``), the action that makes the PD target the
+    reference joint position ``obs[index]`` (``lead`` seconds ahead along the reference's joint
+    velocities ``obs[velocity_index]``). Without ``init_values`` (an actor rebuilt to apply
+    checkpointed params) the params start at scale 1, offset 0, velocity scale 0."""
 
     index: tuple[int, ...]
-    init_values: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    init_values: tuple[tuple[float, ...], ...] | None = None
+    velocity_index: tuple[int, ...] = ()
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         n = len(self.index)
-        scale0, offset0 = self.init_values if self.init_values is not None else ((1.0,) * n, (0.0,) * n)
-        scale = self.param("scale", lambda _: jnp.asarray(scale0, jnp.float32))
-        offset = self.param("offset", lambda _: jnp.asarray(offset0, jnp.float32))
-        return obs[..., np.asarray(self.index)] * scale + offset
+        init = self.init_values if self.init_values is not None else ((1.0,) * n, (0.0,) * n, (0.0,) * n)
+        scale = self.param("scale", lambda _: jnp.asarray(init[0], jnp.float32))
+        offset = self.param("offset", lambda _: jnp.asarray(init[1], jnp.float32))
+        out = obs[..., np.asarray(self.index)] * scale + offset
+        if self.velocity_index:
+            vscale = self.param("velocity_scale", lambda _: jnp.asarray(init[2], jnp.float32))
+            out = out + obs[..., np.asarray(self.velocity_index)] * vscale
+        return out
 
 
 def has_reference_skip(actor_params: Params) -> bool:
     """Whether checkpointed actor params carry the reference skip."""
     return "reference_skip" in actor_params
+
+
+def has_reference_skip_lead(actor_params: Params) -> bool:
+    """Whether checkpointed actor params carry the reference skip's lead (velocity) term."""
+    return has_reference_skip(actor_params) and "velocity_scale" in actor_params["reference_skip"]
+
+
+def _velocity_index(layout: ObsLayout, lead: bool) -> tuple[int, ...]:
+    return reference_skip_velocity_indices(layout) if lead else ()
 
 
 class MoEActor(nn.Module):
@@ -177,7 +205,8 @@ class MoEActor(nn.Module):
     init_std: float = 1.0
     layout: ObsLayout = LAYOUT
     reference_skip: bool = False
-    skip_init: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    skip_init: tuple[tuple[float, ...], ...] | None = None
+    skip_lead: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
@@ -185,6 +214,7 @@ class MoEActor(nn.Module):
         mu_motion = MLP(self.expert_hidden, self.action_dim, s, name="motion_expert")(obs)
         if self.reference_skip:  # the motion expert is a residual on the reference; recovery is not
             mu_motion = mu_motion + ReferenceSkip(reference_skip_indices(self.layout), self.skip_init,
+                                                  _velocity_index(self.layout, self.skip_lead),
                                                   name="reference_skip")(obs)
         mu_recovery = MLP(self.expert_hidden, self.action_dim, s, name="recovery_expert")(obs)
         logits = MLP(self.gate_hidden, 2, s, name="gate")(gate_obs_from_actor_obs(obs, self.layout)) / self.gate_tau
@@ -211,13 +241,15 @@ class MLPActor(nn.Module):
     init_std: float = 1.0
     layout: ObsLayout = LAYOUT
     reference_skip: bool = False
-    skip_init: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    skip_init: tuple[tuple[float, ...], ...] | None = None
+    skip_lead: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
         mean = MLP(self.hidden, self.action_dim, POLICY_OUTPUT_SCALE, name="policy")(obs)
         if self.reference_skip:
             mean = mean + ReferenceSkip(reference_skip_indices(self.layout), self.skip_init,
+                                        _velocity_index(self.layout, self.skip_lead),
                                         name="reference_skip")(obs)
         log_std = self.param("log_std", nn.initializers.constant(math.log(self.init_std)), ())
         return mean, log_std, {}
@@ -258,18 +290,21 @@ class Networks:
 
 
 def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.0,
-                  layout: ObsLayout = LAYOUT, reference_skip: bool = False, robot: Any = None) -> Networks:
+                  layout: ObsLayout = LAYOUT, reference_skip: bool = False, robot: Any = None,
+                  reference_skip_lead: float = 0.0) -> Networks:
     """Build the ``"moe"`` (StableMimic) or ``"mlp"`` (Single-MLP ablation) actor and the critic
     for an observation ``layout`` (default the G1 with a history of 4: ``G1Env.layout``).
     ``reference_skip``: the actor's residual on the reference (module docstring), initialized
     from ``robot``'s default pose and action scale (a `RobotSpec`; None: an actor that will apply
-    checkpointed params)."""
+    checkpointed params); ``reference_skip_lead`` > 0 (seconds) adds its velocity term."""
+    lead = bool(reference_skip and reference_skip_lead > 0.0)
     skip_init = None
     if reference_skip and robot is not None:
         scale = np.asarray(robot.action_scale, np.float64)
         skip_init = (tuple(float(v) for v in 1.0 / scale),
-                     tuple(float(v) for v in -np.asarray(robot.default_joint_pos, np.float64) / scale))
-    skip = dict(reference_skip=reference_skip, skip_init=skip_init, layout=layout)
+                     tuple(float(v) for v in -np.asarray(robot.default_joint_pos, np.float64) / scale),
+                     tuple(float(v) for v in reference_skip_lead / scale))
+    skip = dict(reference_skip=reference_skip, skip_init=skip_init, skip_lead=lead, layout=layout)
     if kind == "moe":
         actor: nn.Module = MoEActor(action_dim=layout.num_actions, gate_tau=gate_tau, init_std=init_std, **skip)
     elif kind == "mlp":
@@ -291,7 +326,7 @@ def make_networks(kind: str = "moe", gate_tau: float = 1.0, init_std: float = 1.
     def critic_apply(params: Params, obs: jax.Array) -> jax.Array:
         return critic.apply({"params": params["critic"]}, obs)
 
-    raw = reference_skip_indices(layout) if reference_skip else ()
+    raw = (reference_skip_indices(layout) + _velocity_index(layout, lead)) if reference_skip else ()
     return Networks(kind, actor, critic, init, actor_apply, critic_apply, layout, raw)
 
 

@@ -151,7 +151,8 @@ class Trainer:
         self.env = G1Env(command, getup, cfg.env, robot=robot, num_envs=cfg.ppo.num_envs)
         p = cfg.ppo
         self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=self.env.layout,
-                                        reference_skip=p.reference_skip, robot=self.env.robot)
+                                        reference_skip=p.reference_skip, robot=self.env.robot,
+                                        reference_skip_lead=p.reference_skip_lead)
         self.optimizer = make_optimizer(p.max_grad_norm, p.learning_rate, p.grad_clip)
         self.loss_config = p.loss_config()
         self._vreset = jax.vmap(self.env.reset, in_axes=(0, None))

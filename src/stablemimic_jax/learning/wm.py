@@ -296,7 +296,8 @@ class WMTrainer:
         self.env = env = G1Env(command, getup, cfg.env, robot=robot, num_envs=cfg.ppo.num_envs)
         p, w = cfg.ppo, cfg.wm
         self.networks = N.make_networks(cfg.actor, gate_tau=p.gate_tau, init_std=p.init_std, layout=env.layout,
-                                        reference_skip=p.reference_skip, robot=env.robot)
+                                        reference_skip=p.reference_skip, robot=env.robot,
+                                        reference_skip_lead=p.reference_skip_lead)
         self.loss_config = p.loss_config()
         # Imagination runs on MJX's JAX kinematics whatever env.physics_impl is.
         self.kin_model = P.put_model(env.mj_model, impl="jax")

@@ -111,7 +111,8 @@ def _deployable_shapes(cfg) -> dict:
     robot = get_robot(cfg.env.robot)
     layout = O.make_layout(robot, history=cfg.env.history)
     nets = N.make_networks(cfg.actor, gate_tau=cfg.ppo.gate_tau, init_std=cfg.ppo.init_std, layout=layout,
-                           reference_skip=cfg.ppo.reference_skip, robot=robot)
+                           reference_skip=cfg.ppo.reference_skip, robot=robot,
+                           reference_skip_lead=cfg.ppo.reference_skip_lead)
     return {"params": jax.eval_shape(nets.init, jax.random.PRNGKey(0)),
             "normalizer": jax.eval_shape(lambda: N.init_normalizer_params(
                 std_eps=cfg.ppo.normalizer_std_eps, layout=layout))}
