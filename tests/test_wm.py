@@ -56,6 +56,22 @@ def test_config_checks_the_world_model_numbers():
     assert Cfg.config_from_dict(old).learner == "ppo"
 
 
+def test_reference_skip_lead_reaches_every_actor_built_from_a_config():
+    """``ppo.reference_skip_lead``: the deployable shapes (publish, export, resume) and both
+    trainers' actors carry the skip's velocity term."""
+    from stablemimic_jax.learning.ppo import Trainer
+    from stablemimic_jax.runs import files
+
+    led = ["ppo.num_envs=4", "ppo.reference_skip=true", "ppo.reference_skip_lead=0.02"]
+    for overrides in (led, led + ["learner=wm", "wm.buffer_size=256", "wm.min_fill=4", "wm.model_window=3"]):
+        cfg = Cfg.make_config("moe", "smoke", overrides)
+        assert N.has_reference_skip_lead(files._deployable_shapes(cfg)["params"]["actor"])
+        nets = (W.WMTrainer if cfg.learner == "wm" else Trainer)(cfg).networks
+        assert N.has_reference_skip_lead(jax.eval_shape(nets.init, jax.random.PRNGKey(0))["actor"])
+    plain = Cfg.make_config("moe", "smoke", ["ppo.num_envs=4", "ppo.reference_skip=true"])
+    assert not N.has_reference_skip_lead(files._deployable_shapes(plain)["params"]["actor"])
+
+
 # ---------------------------------------------------------------------------------------------
 def test_analytic_reward_equals_the_env_reward_per_term(wm_tiny):
     """`G1Env.successor` on the kinematics of the real successor (qpos, qvel) gives the env's own

@@ -357,7 +357,7 @@ class WMConfig:
     critic_lr: float = 1e-3
     critic_fits: int = 4
     critic_max_grad_norm: float = 1.0
-    action_noise: float = 0.2         # std of the collection noise (action units), also in imagination
+    action_noise: float = 0.2         # std of the collection noise (action units), also in imagination unless imagine_noise >= 0
     imagine_noise: float = -1.0       # std of the imagined actions' noise; -1: action_noise (XMimic: 0)
     policy_b2: float = 0.999          # the policy optimizer's Adam second-moment decay (XMimic: 0.95)
     policy_clip_value: float = 0.0    # > 0: elementwise clip of the policy gradient after the norm clip (XMimic: 0.1)

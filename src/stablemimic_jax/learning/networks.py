@@ -41,7 +41,8 @@ initialized from the robot; trained with the rest). Those 29 observation entries
 With a lead (``ppo.reference_skip_lead`` = L seconds > 0) the skip also adds ``qd_ref * velocity_scale``
 (the command's joint velocities of the newest frame, left raw too; ``velocity_scale`` initialized to
 L / action_scale), so a fresh actor's target is ``q_ref + L qd_ref``: with L = the control step,
-the next frame's reference, as XMimic's skip is.
+the next frame's reference, as XMimic's skip is. Like every actor input, ``qd_ref`` is clipped at
+``+-obs_clip`` (in training and in the ONNX graph alike), so the lead is at most ``obs_clip * L`` rad.
 
 Action distribution: a diagonal Gaussian with the shared std, no tanh squashing (actions are
 joint-target offsets and the environment clips nothing).
