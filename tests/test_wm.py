@@ -575,7 +575,6 @@ def test_policy_optimizer_clips_elementwise_and_imagination_noise_is_its_own(wm_
     for noise in ("0", "-1"):
         t = copy.copy(tr)
         t.cfg = Cfg.apply_overrides(cfg, [f"wm.imagine_noise={noise}"])
-        t.imagine_noise = W.WMTrainer.imagine_noise_of(t.cfg)
         imagine = jax.jit(t.imagine)
         rate[noise] = [np.asarray(imagine(ts.actor, ts.params, ts.model, ts, starts, jax.random.PRNGKey(k))[1]
                                   ["traj"]["terms"]["action_rate"][0]) for k in (1, 2)]

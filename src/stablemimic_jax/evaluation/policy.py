@@ -82,6 +82,7 @@ class JaxPolicy:
         self.layout = layout
         nets = N.make_networks(self.kind, gate_tau=gate_tau, layout=layout,
                                reference_skip=N.has_reference_skip(ap),  # its params come with it
+                               # any lead > 0 builds the velocity term; its value comes with the params
                                reference_skip_lead=float(N.has_reference_skip_lead(ap)))
         mean, std = normalizer_mean_std(normalizer, layout)
         mean, std = jnp.asarray(mean), jnp.asarray(std)

@@ -132,20 +132,22 @@ class MLP(nn.Module):
 POLICY_OUTPUT_SCALE = 0.01  # gain of the experts', the gate's and the MLP actor's output layers
 
 
+def _newest_frame_indices(layout: ObsLayout, block: str) -> tuple[int, ...]:
+    sl = layout.frame_slice(block)
+    start = (layout.history - 1) * layout.frame_size
+    return tuple(range(start + sl.start, start + sl.stop))
+
+
 def reference_skip_indices(layout: ObsLayout = LAYOUT) -> tuple[int, ...]:
     """Actor-obs indices of the command's joint positions in the newest frame (the reference skip's
     input, left unnormalized when the skip is on)."""
-    sl = layout.frame_slice("ref_joint_pos")
-    start = (layout.history - 1) * layout.frame_size
-    return tuple(range(start + sl.start, start + sl.stop))
+    return _newest_frame_indices(layout, "ref_joint_pos")
 
 
 def reference_skip_velocity_indices(layout: ObsLayout = LAYOUT) -> tuple[int, ...]:
     """Actor-obs indices of the command's joint velocities in the newest frame (the lead term of
     the reference skip, left unnormalized when the lead is on)."""
-    sl = layout.frame_slice("ref_joint_vel")
-    start = (layout.history - 1) * layout.frame_size
-    return tuple(range(start + sl.start, start + sl.stop))
+    return _newest_frame_indices(layout, "ref_joint_vel")
 
 
 class ReferenceSkip(nn.Module):

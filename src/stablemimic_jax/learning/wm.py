@@ -313,8 +313,6 @@ class WMTrainer:
                                              w.policy_clip_value),
                         critic=make_optimizer(w.critic_lr, w.critic_max_grad_norm, w.optimizer),
                         model=make_optimizer(w.model_lr, w.model_max_grad_norm, w.optimizer))
-        # the imagined actions' noise std: wm.imagine_noise, or (-1) the collection's wm.action_noise
-        self.imagine_noise = self.imagine_noise_of(cfg)
         self._vreset = jax.vmap(env.reset, in_axes=(0, None))
         self._vstep = jax.vmap(env.step, in_axes=(0, 0, None, 0))
         self._init = Compiled(self._init_fn, (), "init")
@@ -550,7 +548,7 @@ class WMTrainer:
         if cfg.wm.expert_credit == "regime" and "expert_means" in aux:
             motion = ((state.regime != RECOVERY) | state.recovered_like).astype(jnp.float32)
             mean = credit_by_regime(aux["gate_weights"], aux["expert_means"], motion)
-        action = jnp.clip(mean + self.imagine_noise * jax.random.normal(k_a, mean.shape),
+        action = jnp.clip(mean + self.imagine_noise_of(cfg) * jax.random.normal(k_a, mean.shape),
                           -cfg.env.action_clip, cfg.env.action_clip)
         qpos, qvel = self.predict(model, ts.model_stats, state.data.qpos, state.data.qvel, action,
                                   self._context(state.rand))
