@@ -288,6 +288,71 @@ def test_nonfinite_update_is_skipped(small_trainer):
     assert int(ts.iteration) == 1
 
 
+def test_compile_ahead_compiles_the_loop_side_by_side_and_runs_as_compiled_on_call():
+    """`common.compile_ahead`: the loop's programs are lowered from the shapes the program before
+    returns and compiled in background threads; the first calls run those executables, with the
+    results of programs compiled on their calls. A second call compiles nothing; a restored state
+    skips ``init``; a sharded trainer and a test's stand-in are left to compile on their calls."""
+    from stablemimic_jax.learning.common import Compiled, compile_ahead
+    traces = []
+
+    def init(k):
+        traces.append("init")
+        return {"x": jnp.zeros(3) + k[0].astype(jnp.float32), "it": jnp.int32(0), "w": 1.0}
+
+    def rollout(ts):
+        traces.append("rollout")
+        return dict(ts, it=ts["it"] + 1), ts["x"] * 2.0 + ts["w"]
+
+    def update(ts, traj):
+        traces.append("update")
+        return dict(ts, x=ts["x"] + traj), {"loss": jnp.sum(traj)}
+
+    class Toy:
+        mesh = None
+
+        def __init__(self):
+            self._init = Compiled(init, (), "init")
+            self.rollout = Compiled(rollout, (0,), "rollout")
+            self.update = Compiled(update, (0,), "update")
+            self._warm = Compiled(lambda ts, traj: ts, (0,), "normalizer_warmup")
+            self.train_step = Compiled(lambda ts: update(*rollout(ts)), (0,), "train_step")
+
+    def loop(tr):
+        ts = tr._init(jax.random.PRNGKey(3))
+        for _ in range(2):
+            ts, traj = tr.rollout(ts)
+            ts, m = tr.update(ts, traj)
+        return jax.tree.map(np.asarray, (ts, m))
+
+    plain = loop(Toy())
+    tr = Toy()
+    compile_ahead(tr)
+    assert traces[-3:] == ["init", "rollout", "update"]
+    assert [p._pending is not None for p in (tr._init, tr.rollout, tr.update, tr._warm, tr.train_step)] == \
+        [True, True, True, False, False]
+    n = len(traces)
+    ahead = loop(tr)
+    assert len(traces) == n  # no program was traced again on its call
+    jax.tree.map(np.testing.assert_array_equal, ahead, plain)
+    assert all(p.compile_s > 0 and p.waited_s >= 0 for p in (tr._init, tr.rollout, tr.update))
+    compile_ahead(tr)
+    assert len(traces) == n  # all compiled: nothing traced
+    # a restored state: rollout and update only
+    tr2 = Toy()
+    compile_ahead(tr2, jax.eval_shape(init, jax.random.PRNGKey(0)))
+    assert [p._pending is not None for p in (tr2._init, tr2.rollout, tr2.update)] == [False, True, True]
+    jax.tree.map(np.testing.assert_array_equal, loop(tr2), plain)
+    # sharded, or a stand-in for a program: nothing ahead
+    tr3 = Toy()
+    tr3.mesh = "a mesh"
+    compile_ahead(tr3)
+    tr4 = Toy()
+    tr4.update = lambda ts, traj: update(ts, traj)
+    compile_ahead(tr4)
+    assert all(p._pending is None and p._exe is None for p in (tr3._init, tr3.rollout, tr4._init, tr4.rollout))
+
+
 # ----------------------------------------------------------------------------- the termination table
 def _term_ctx(dz_anchor=0.0, dz_ee=0.0, tilt=0.0):
     """A standing 3-body robot (anchor 0, end-effectors 1, 2) and a command moved by the given

@@ -588,13 +588,14 @@ def test_healing_checkpoint_truncation_and_horizon(tiny, tmp_path, capsys):
 
 
 class _Patched:
-    """A stand-in for a trainer's compiled function (the loop reads name / _exe / compile_s)."""
+    """A stand-in for a trainer's compiled function (the loop reads name / _exe / compile_s / waited_s)."""
 
     def __init__(self, real, fn):
         self.real, self.fn, self.name = real, fn, real.name
 
     _exe = property(lambda self: self.real._exe)
     compile_s = property(lambda self: self.real.compile_s)
+    waited_s = property(lambda self: self.real.waited_s)
 
     def __call__(self, *args):
         return self.fn(*args)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import time
 import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable
 
 import jax
@@ -117,19 +118,89 @@ def add_env_steps(c: jax.Array, n: int) -> jax.Array:
 
 
 class Compiled:
-    """A jitted function compiled ahead of time on its first call (compile time recorded)."""
+    """A jitted function compiled ahead of time on its first call (compile time recorded), or
+    earlier, in the background, by `lower_ahead`.
+
+    ``compile_s``: the program's own lowering + compilation seconds, wherever it ran. ``waited_s``:
+    the seconds its first call was held up by it (``compile_s`` when compiled on that call; less,
+    down to ~0, when `compile_ahead` compiled it beside the others)."""
 
     def __init__(self, fn: Callable, donate: tuple[int, ...], name: str):
         self.name = name
         self._jit = jax.jit(fn, donate_argnums=donate)
         self._exe = None
+        self._pending: Future | None = None
         self.compile_s: float | None = None
+        self.waited_s: float | None = None
+
+    def lower_ahead(self, *args):
+        """Trace and lower for ``args`` (arrays or `jax.ShapeDtypeStruct`s of the first call's
+        types) in this thread, and hand the XLA compilation to a background thread (it releases
+        the GIL, so several programs compile at once); the first call waits for it. Returns the
+        outputs' shapes (`jax.ShapeDtypeStruct`s), the input of the program that follows."""
+        t0 = time.perf_counter()
+        traced = self._jit.trace(*args)
+        if self._exe is None and self._pending is None:
+            lowered = traced.lower()
+            lower_s = time.perf_counter() - t0
+
+            def build():
+                t = time.perf_counter()
+                exe = lowered.compile()
+                self.compile_s = lower_s + time.perf_counter() - t
+                return exe
+            self._pending = _compile_pool().submit(build)
+        return traced.out_info
 
     def __call__(self, *args):
         if self._exe is None:
             t0 = time.perf_counter()
-            self._exe = self._jit.lower(*args).compile()
-            self.compile_s = time.perf_counter() - t0
+            if self._pending is not None:
+                pending, self._pending = self._pending, None
+                self._exe = pending.result()  # a compile error surfaces here, on the call
+            else:
+                self._exe = self._jit.lower(*args).compile()
+                self.compile_s = time.perf_counter() - t0
+            self.waited_s = time.perf_counter() - t0
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
             return self._exe(*args)
+
+
+@functools.cache
+def _compile_pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=4, thread_name_prefix="xla-compile")
+
+
+def compile_ahead(trainer, ts=None, warmup: bool = False) -> None:
+    """Compile the training loop's programs side by side before their first calls: each is traced
+    and lowered here, one after the other (tracing holds the GIL), from the shapes the one before
+    it returns, and XLA compiles them all at once in background threads. On the first H200 run
+    the `wm` learner's init, rollout and update compiled one after another in 20 + 61 + 113 s, a
+    fifth of a 15-minute GPU stretch; side by side the wait is about the longest one.
+
+    ``ts``: the state the loop starts from (a restored one; its shapes suffice), or None for a
+    fresh run (then ``init`` is compiled too, and the normalizer warmup's program with ``warmup``).
+    The programs are the ones `runs.train` calls: rollout and update, or the fused ``train_step``
+    when the learner runs several iterations per call. A sharded trainer (``--devices``) is left
+    to compile on its calls: shapes alone do not carry the shardings."""
+    if getattr(trainer, "mesh", None) is not None:
+        return
+    fused = getattr(trainer, "iterations_per_call", 1) > 1
+    progs = [trainer.rollout, trainer.train_step if fused else trainer.update]
+    if ts is None:
+        progs += [trainer._init] + ([trainer._warm] if warmup else [])
+    if not all(isinstance(p, Compiled) for p in progs):  # a test's stand-in: compiled on its calls
+        return
+    if all(p._exe is not None or p._pending is not None for p in progs):
+        return
+    if ts is None:
+        ts = trainer._init.lower_ahead(jax.random.PRNGKey(0))
+    ts = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)), ts)
+    ts1, traj = trainer.rollout.lower_ahead(ts)
+    if warmup:
+        trainer._warm.lower_ahead(ts1, traj)
+    if fused:
+        trainer.train_step.lower_ahead(ts)
+    else:
+        trainer.update.lower_ahead(ts1, traj)

@@ -48,8 +48,8 @@ from stablemimic_jax.robots import get_robot
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
 from stablemimic_jax.config import TrainConfig, check_choice, validate_config
-from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, load_libraries, normalizer_weights,
-                                             rollout_metrics)
+from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, load_libraries,
+                                             normalizer_weights, rollout_metrics)
 from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, ppo_loss
 from stablemimic_jax.robots.spec import RobotSpec
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
@@ -198,8 +198,10 @@ class Trainer:
         """Fresh TrainingState; with ``ppo.normalizer_warmup`` the observation statistics are
         first gathered on one rollout (as rsl_rl's normalizer already holds statistics at its
         first update), so the first update does not learn on identity-normalized observations."""
+        warmup = self.cfg.ppo.normalizer_warmup if warmup is None else warmup
+        compile_ahead(self, warmup=warmup)
         ts = self._init(jax.random.PRNGKey(self.cfg.seed if seed is None else seed))
-        if self.cfg.ppo.normalizer_warmup if warmup is None else warmup:
+        if warmup:
             ts = self.warmup_normalizer(ts)
         return ts
 

@@ -58,8 +58,8 @@ from stablemimic_jax.envs.regimes import RECOVERY, TRACKING
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.losses import gate_losses, masked_mean
-from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, load_libraries, normalizer_weights,
-                                             rollout_metrics)
+from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, load_libraries,
+                                             normalizer_weights, rollout_metrics)
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, all_finite, strong_types
 from stablemimic_jax.robots import get_robot
 from stablemimic_jax.robots.spec import RobotSpec
@@ -353,8 +353,10 @@ class WMTrainer:
     def init(self, seed: int | None = None, warmup: bool | None = None) -> WMTrainingState:
         """Fresh state; with ``ppo.normalizer_warmup`` one collection seeds the observation
         statistics first (its transitions stay in the buffer)."""
+        warmup = self.cfg.ppo.normalizer_warmup if warmup is None else warmup
+        compile_ahead(self, warmup=warmup)
         ts = self._init(jax.random.PRNGKey(self.cfg.seed if seed is None else seed))
-        if self.cfg.ppo.normalizer_warmup if warmup is None else warmup:
+        if warmup:
             ts, traj = self.rollout(ts)
             ts = self._warm(ts, traj)
         return ts

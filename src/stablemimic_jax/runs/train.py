@@ -59,6 +59,7 @@ from stablemimic_jax.runs.runctl import (
     nonfinite_advice,
 )
 from stablemimic_jax.runs.runlog import RunLogger
+from stablemimic_jax.learning.common import compile_ahead
 from stablemimic_jax.learning.ppo import Trainer, TrainingState
 from stablemimic_jax.learning.wm import make_trainer
 
@@ -210,6 +211,7 @@ def _start(run: _Run, resume) -> tuple[TrainingState, bool]:
         _check_horizon(cfg, src.iteration, src.path)
         run.run_id = source_run_id(src)
         _refuse_other_run(run.run_dir, resume, run.run_id)
+        compile_ahead(trainer, trainer.abstract_state())  # the loop's programs compile while the state loads
         ts = None
         if src.kind == "checkpoint":
             try:
@@ -278,7 +280,7 @@ def _iterate(run: _Run, ts):
         ts, metrics = trainer.train_step(ts)
         jax.block_until_ready(metrics)
         run.ran += 1
-        t = time.perf_counter() - ta - (trainer.compile_s.get("train_step", 0.0) if first else 0.0)
+        t = time.perf_counter() - ta - ((trainer.train_step.waited_s or 0.0) if first else 0.0)
         if first:
             print(f"compiled train_step ({trainer.iterations_per_call} iterations per call) in "
                   f"{trainer.compile_s.get('train_step', 0):.1f}s", file=run.stream, flush=True)
@@ -293,11 +295,12 @@ def _iterate(run: _Run, ts):
     tc = time.perf_counter()
     run.ran += 1
     comp = trainer.compile_s
-    t_roll = (tb - ta) - (comp.get("rollout", 0.0) if first_roll else 0.0)
-    t_upd = (tc - tb) - (comp.get("update", 0.0) if first_upd else 0.0)
+    t_roll = (tb - ta) - ((trainer.rollout.waited_s or 0.0) if first_roll else 0.0)
+    t_upd = (tc - tb) - ((trainer.update.waited_s or 0.0) if first_upd else 0.0)
     if first_roll or first_upd:
-        print(f"compiled rollout in {comp.get('rollout', 0):.1f}s, update in {comp.get('update', 0):.1f}s",
-              file=run.stream, flush=True)
+        waited = (trainer.rollout.waited_s or 0.0) + (trainer.update.waited_s or 0.0)
+        print(f"compiled rollout in {comp.get('rollout', 0):.1f}s, update in {comp.get('update', 0):.1f}s "
+              f"(side by side: their first calls waited {waited:.1f}s)", file=run.stream, flush=True)
     return ts, metrics, (t_roll, t_upd)
 
 
