@@ -21,7 +21,7 @@ from stablemimic_jax.config import RewardConfig
 from stablemimic_jax.envs.env import RECOVERY, TERMINATION_CAUSES, TRACKING
 from stablemimic_jax.learning.losses import PPOBatch, ppo_loss
 from stablemimic_jax.envs.sampler import BinTable, SamplerState, update_from_rollout
-from stablemimic_jax.config import PPOConfig, make_config
+from stablemimic_jax.config import PPOConfig, TrainConfig, make_config
 from stablemimic_jax.learning.ppo import clip_each_network
 
 
@@ -292,7 +292,8 @@ def test_compile_ahead_compiles_the_loop_side_by_side_and_runs_as_compiled_on_ca
     """`common.compile_ahead`: the loop's programs are lowered from the shapes the program before
     returns and compiled in background threads; the first calls run those executables, with the
     results of programs compiled on their calls. A second call compiles nothing; a restored state
-    skips ``init``; a sharded trainer and a test's stand-in are left to compile on their calls."""
+    skips ``init``; a sharded trainer, a test's stand-in and ``compile_ahead=false`` are left to
+    compile on their calls."""
     from stablemimic_jax.learning.common import Compiled, compile_ahead
     traces = []
 
@@ -350,7 +351,10 @@ def test_compile_ahead_compiles_the_loop_side_by_side_and_runs_as_compiled_on_ca
     tr4 = Toy()
     tr4.update = lambda ts, traj: update(ts, traj)
     compile_ahead(tr4)
-    assert all(p._pending is None and p._exe is None for p in (tr3._init, tr3.rollout, tr4._init, tr4.rollout))
+    tr5 = Toy()
+    tr5.cfg = TrainConfig(compile_ahead=False)
+    compile_ahead(tr5)
+    assert all(p._pending is None and p._exe is None for t in (tr3, tr4, tr5) for p in (t._init, t.rollout))
 
 
 # ----------------------------------------------------------------------------- the termination table

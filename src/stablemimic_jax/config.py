@@ -424,6 +424,7 @@ class TrainConfig:
     keep_checkpoints: int = 5         # newest complete checkpoints kept (0: all); ~360 MB each at 4096 envs
     max_nonfinite: int = 3            # skipped (non-finite) updates in a row that stop the run
     learner: str = "ppo"              # "ppo" (the paper's) or "wm" (the world-model learner, WMConfig)
+    compile_ahead: bool = True        # compile the loop's programs side by side at init (learning.common.compile_ahead)
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     wm: WMConfig = field(default_factory=WMConfig)

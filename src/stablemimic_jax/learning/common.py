@@ -183,8 +183,10 @@ def compile_ahead(trainer, ts=None, warmup: bool = False) -> None:
     fresh run (then ``init`` is compiled too, and the normalizer warmup's program with ``warmup``).
     The programs are the ones `runs.train` calls: rollout and update, or the fused ``train_step``
     when the learner runs several iterations per call. A sharded trainer (``--devices``) is left
-    to compile on its calls: shapes alone do not carry the shardings."""
-    if getattr(trainer, "mesh", None) is not None:
+    to compile on its calls: shapes alone do not carry the shardings; ``--set compile_ahead=false``
+    compiles each program on its first call, one after another, as before."""
+    cfg = getattr(trainer, "cfg", None)
+    if getattr(trainer, "mesh", None) is not None or not getattr(cfg, "compile_ahead", True):
         return
     fused = getattr(trainer, "iterations_per_call", 1) > 1
     progs = [trainer.rollout, trainer.train_step if fused else trainer.update]
