@@ -211,7 +211,6 @@ def _start(run: _Run, resume) -> tuple[TrainingState, bool]:
         _check_horizon(cfg, src.iteration, src.path)
         run.run_id = source_run_id(src)
         _refuse_other_run(run.run_dir, resume, run.run_id)
-        compile_ahead(trainer, trainer.abstract_state())  # the loop's programs compile while the state loads
         ts = None
         if src.kind == "checkpoint":
             try:
@@ -235,6 +234,7 @@ def _start(run: _Run, resume) -> tuple[TrainingState, bool]:
             print(f"nothing to do: the run is at iteration {run.it} of {cfg.iterations} (continue it with "
                   f"--iterations N > {run.it})", file=stream, flush=True)
             return ts, False
+        compile_ahead(trainer, ts)  # the loop's programs, side by side (a fresh run's init does this itself)
     else:
         _refuse_existing_run(run.run_dir)
         run.run_id = new_run_id()
