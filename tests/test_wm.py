@@ -533,6 +533,53 @@ def test_recovery_objective_weight_scales_the_recovery_starts_returns(wm_tiny):
             Cfg.validate_config(Cfg.apply_overrides(cfg, [f"wm.recovery_objective_weight={bad}"]))
 
 
+def test_gate_losses_hold_the_imagined_states_fixed_unless_asked(wm_tiny):
+    """``wm.gate_loss_states``: with every start a recovery one at zero return weight the policy
+    loss is the gate losses alone. "fixed" (default): their gradient is that of PPO's gate losses
+    on the imagined observations held fixed; "imagined": the same loss value, but its gradient
+    also runs back through the world model into the earlier actions, so it differs. A config.json
+    from before the field keeps "imagined"."""
+    import copy
+
+    from stablemimic_jax.envs.regimes import RECOVERY
+
+    cfg, tr = wm_tiny
+    ts = tr.init(warmup=False)
+    starts = jax.tree.map(lambda x: x[: cfg.wm.policy_batch], W.compact_state(ts.env_state))
+    starts["regime"] = jnp.full_like(starts["regime"], RECOVERY)
+    key = jax.random.PRNGKey(3)
+    out = {}
+    for mode in ("fixed", "imagined"):
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, ["wm.recovery_objective_weight=0", f"wm.gate_loss_states={mode}"])
+        (loss, aux), g = jax.jit(jax.value_and_grad(t.imagine, has_aux=True))(
+            ts.actor, ts.params, ts.model, ts, starts, key)
+        assert float(aux["objective"]) == 0.0 and float(loss) > 0.0
+        out[mode] = (float(loss), g, aux["traj"])
+    traj = out["fixed"][2]
+    assert "obs" in traj and "obs" not in out["imagined"][2]
+    ends = jnp.maximum(traj["hard_end"], traj["timeout"])
+
+    def ppo_style(actor):  # the gate losses of the actor re-applied to the observations as data
+        _, a = jax.vmap(lambda o: tr._policy_mean(actor, ts.normalizer, o))(traj["obs"])
+        return gate_losses({k: a[k] for k in W.GATE_AUX}, traj["gate_target"], traj["regime"], ends,
+                           traj["is_transition"], tr.loss_config)[0]
+
+    want = jax.jit(jax.grad(ppo_style))(ts.actor)
+    np.testing.assert_allclose(out["fixed"][0], out["imagined"][0], rtol=1e-5)
+    np.testing.assert_allclose(out["fixed"][0], float(ppo_style(ts.actor)), rtol=1e-5)
+    flat = lambda tree: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
+    np.testing.assert_allclose(flat(out["fixed"][1]), flat(want), rtol=1e-4, atol=1e-8)
+    diff = np.abs(flat(out["imagined"][1]) - flat(want)).max()
+    assert diff > 1e-4 * np.abs(flat(want)).max()  # the path through the dynamics is there
+    d = Cfg.config_to_dict(cfg)
+    del d["wm"]["gate_loss_states"]
+    assert Cfg.config_from_dict(d).wm.gate_loss_states == "imagined"
+    assert Cfg.config_from_dict(Cfg.config_to_dict(cfg)).wm.gate_loss_states == "fixed"
+    with pytest.raises(ValueError, match="wm.gate_loss_states"):
+        Cfg.validate_config(Cfg.apply_overrides(cfg, ["wm.gate_loss_states=both"]))
+
+
 def test_policy_optimizer_clips_elementwise_and_imagination_noise_is_its_own(wm_tiny):
     """XMimic's policy optimizer: the global-norm clip, then ``wm.policy_clip_value`` elementwise,
     then Adam with ``wm.policy_b2``; ``wm.imagine_noise`` sets the imagined actions' noise apart from

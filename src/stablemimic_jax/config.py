@@ -35,6 +35,7 @@ CHOICES = {
     "wm.optimizer": ("adam", "muon"),
     "wm.expert_credit": ("blend", "regime"),
     "wm.command_starts_from": ("command", "tracking", "tracking_reset"),
+    "wm.gate_loss_states": ("fixed", "imagined"),
     "wm.critic_from": ("all", "command"),
 }
 
@@ -394,6 +395,13 @@ class WMConfig:
     # learning only from command-regime states (and recovered-like ones), the recovery expert only
     # from recovery states; the action, the gate's gradient and the gate losses are unchanged.
     expert_credit: str = "blend"
+    # What the gate losses on the imagined states differentiate (the MoE actor): "fixed" (default)
+    # the actor's parameters at the imagined states held fixed, as PPO's gate losses do on its
+    # rollout (the gate and the experts learn to label and align there); "imagined": also through
+    # the imagined trajectory, so the cross-entropy's gradient flows back through the world model
+    # into the earlier actions, and the experts learn to steer the robot into states the gate
+    # labels easily (a get-up start's (0, 1) target pulls the blended action toward lying states).
+    gate_loss_states: str = "fixed"
 
 
 @dataclass(frozen=True)
@@ -576,6 +584,7 @@ def validate_config(cfg: TrainConfig) -> None:
     values = {"env.physics_impl": cfg.env.physics_impl, "env.warp_graph_mode": cfg.env.warp_graph_mode,
               "learner": cfg.learner, "wm.optimizer": w.optimizer, "wm.expert_credit": w.expert_credit,
               "wm.command_starts_from": w.command_starts_from, "wm.critic_from": w.critic_from,
+              "wm.gate_loss_states": w.gate_loss_states,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
                                                       "transition_coef_on", "normalizer_from")}}
@@ -626,10 +635,14 @@ def config_to_dict(cfg: TrainConfig) -> dict:
 
 def config_from_dict(d: dict) -> TrainConfig:
     """Inverse of ``config_to_dict`` (lists back to tuples); unknown keys are an error. A config
-    written before get-up segmentation existed (no ``segment_getups`` key) keeps whole clips."""
+    written before get-up segmentation existed (no ``segment_getups`` key) keeps whole clips; a
+    world-model config written before ``wm.gate_loss_states`` existed keeps its gate losses
+    through the imagined trajectory ("imagined"), as it trained."""
     d = dict(d)
     d.pop("run_id", None)  # config.json also records the run's id (not a setting)
     d.setdefault("segment_getups", False)
+    if isinstance(d.get("wm"), dict) and "gate_loss_states" not in d["wm"]:
+        d["wm"] = dict(d["wm"], gate_loss_states="imagined")
     return _from_dict(TrainConfig(), d, "config")
 
 

@@ -21,7 +21,8 @@ One iteration (``WMTrainer``; ``config.WMConfig`` holds every number), one compi
                      regime's reward and the transition blend), tracking terminations soft
                      (`terminations.soft_survival`), the critic bootstrapping at the horizon
                      (SHAC); the gate losses of PPO (`losses.gate_losses`) on the imagined
-                     states with their regime labels;
+                     states with their regime labels, each state held fixed as PPO's rollout
+                     states are (``wm.gate_loss_states``, `imagined_gate_losses`);
     ``_fit_critic``  **fit the critic** ``critic_fits`` times on the imagined TD(lambda) targets
                      (``wm.critic_from="command"``: only those of rollouts from command starts);
     EMA              ``params["actor"]`` is the EMA (``wm.ema``) of the online actor: the policy
@@ -70,6 +71,8 @@ from stablemimic_jax.sim import physics as P
 STATE_FIELDS = ("actor_hist", "critic_hist", "regime", "cmd_clip", "cmd_frame", "get_clip", "get_frame",
                 "align_xy", "steps", "err_steps", "trans_steps", "recovered_like", "last_action",
                 "push_countdown", "rand", "start_library", "ep_track", "ep_budget")
+# The MoE actor's outputs the gate losses read (`losses.gate_losses`).
+GATE_AUX = ("gate_logits", "gate_weights", "expert_means")
 
 
 # ====================================================================== world model
@@ -567,8 +570,23 @@ class WMTrainer:
         out = dict(reward=reward, soft=soft, hard_end=hard_end, timeout=timeout, next_value=value,
                    critic_obs=state.critic_obs, gate_target=info["gate_target"], regime=info["regime"],
                    is_transition=info["is_transition"], terms=info["reward_terms"],
-                   gate={k: aux[k] for k in ("gate_logits", "gate_weights", "expert_means") if k in aux})
+                   gate={k: aux[k] for k in GATE_AUX if k in aux})
+        if cfg.wm.gate_loss_states == "fixed" and "gate_logits" in aux:
+            out["obs"] = state.obs  # the gate losses re-read the actor here, the state held fixed
         return nxt, out
+
+    def imagined_gate_losses(self, actor_params, ts, traj, ends):
+        """PPO's gate losses (`losses.gate_losses`) on the imagined states with their regime labels.
+        ``wm.gate_loss_states="fixed"``: the actor is applied again to the imagined observations
+        under ``stop_gradient``, so the losses train the gate and experts at those states, as PPO's
+        do on its rollout; "imagined": the actor outputs of the rollout itself, whose gradient also
+        runs back through the world model into the earlier actions."""
+        gate = traj["gate"]
+        if "obs" in traj:
+            obs = jax.lax.stop_gradient(traj["obs"])
+            _, aux = jax.vmap(lambda o: self._policy_mean(actor_params, ts.normalizer, o))(obs)
+            gate = {k: aux[k] for k in GATE_AUX}
+        return gate_losses(gate, traj["gate_target"], traj["regime"], ends, traj["is_transition"], self.loss_config)
 
     def imagine(self, actor_params, params, model, ts, starts: dict, key):
         """``horizon`` imagined steps from ``starts`` (compact states, batch-leading). Returns the
@@ -598,8 +616,7 @@ class WMTrainer:
         traj = dict(traj, start_command=start_kind(starts, "command").astype(jnp.float32))  # (B,)
         ret = ret + disc * weight * traj["next_value"][-1]
         ends = jnp.maximum(traj["hard_end"], traj["timeout"])
-        gate_loss, g = gate_losses(traj["gate"], traj["gate_target"], traj["regime"], ends, traj["is_transition"],
-                                   self.loss_config)
+        gate_loss, g = self.imagined_gate_losses(actor_params, ts, traj, ends)
         # each start's return, a recovery start's weighted by ``wm.recovery_objective_weight``
         start_weight = jnp.where(traj["start_command"] > 0, 1.0, w.recovery_objective_weight)
         objective = -jnp.mean(start_weight * ret) / H
