@@ -569,10 +569,11 @@ class WMTrainer:
                                                                cfg.ppo.obs_clip))
         out = dict(reward=reward, soft=soft, hard_end=hard_end, timeout=timeout, next_value=value,
                    critic_obs=state.critic_obs, gate_target=info["gate_target"], regime=info["regime"],
-                   is_transition=info["is_transition"], terms=info["reward_terms"],
-                   gate={k: aux[k] for k in GATE_AUX if k in aux})
+                   is_transition=info["is_transition"], terms=info["reward_terms"])
         if cfg.wm.gate_loss_states == "fixed" and "gate_logits" in aux:
             out["obs"] = state.obs  # the gate losses re-read the actor here, the state held fixed
+        else:  # the gate losses read these outputs (none for the Single-MLP actor)
+            out["gate"] = {k: aux[k] for k in GATE_AUX if k in aux}
         return nxt, out
 
     def imagined_gate_losses(self, actor_params, ts, traj, ends):
@@ -581,11 +582,12 @@ class WMTrainer:
         under ``stop_gradient``, so the losses train the gate and experts at those states, as PPO's
         do on its rollout; "imagined": the actor outputs of the rollout itself, whose gradient also
         runs back through the world model into the earlier actions."""
-        gate = traj["gate"]
         if "obs" in traj:
             obs = jax.lax.stop_gradient(traj["obs"])
             _, aux = jax.vmap(lambda o: self._policy_mean(actor_params, ts.normalizer, o))(obs)
             gate = {k: aux[k] for k in GATE_AUX}
+        else:
+            gate = traj["gate"]
         return gate_losses(gate, traj["gate_target"], traj["regime"], ends, traj["is_transition"], self.loss_config)
 
     def imagine(self, actor_params, params, model, ts, starts: dict, key):
