@@ -5,7 +5,11 @@ as PD targets (a perfect open-loop replay of the clip). Counts recovery successe
 the first episode of each env.
 
     python docs/cpu_dance64/getup_replay.py N_ENVS STEPS [GETUP CSVs...]
+
+Extra config overrides (space-separated, as ``--set``) in the environment variable GETUP_SET,
+e.g. ``GETUP_SET="env.randomization.kp_scale=4,4"``.
 """
+import os
 import sys
 import numpy as np, jax, jax.numpy as jnp
 from stablemimic_jax.config import make_config
@@ -15,7 +19,7 @@ from stablemimic_jax.paths import lafan_dir
 
 n_envs, steps = int(sys.argv[1]), int(sys.argv[2])
 getups = tuple(sys.argv[3:]) or tuple(str(p) for p in sorted(lafan_dir().glob("fallAndGetUp*.csv")))
-cfg = make_config("moe", overrides=["env.reset.recovery_fraction=1.0"], getup_motions=getups)
+cfg = make_config("moe", overrides=["env.reset.recovery_fraction=1.0", *os.environ.get("GETUP_SET", "").split()], getup_motions=getups)
 env = G1Env(*load_libraries(cfg), cfg.env)
 get = env.get
 reset = jax.jit(jax.vmap(env.reset))
