@@ -27,7 +27,7 @@ for path in map(Path, args[1:] if quarters else args[2:]):
     n = int(rows[-1]["iteration"])
     if quarters:
         q = max(n // 4, 1)
-        first, last = share(rows, q, 4)[0], share(rows, q, 4)[3]
+        first, _, _, last = share(rows, q, 4)
         print(f"{path.name}: {n} it., first quarter {first:.2f}, last quarter {last:.2f}")
     else:
         print(f"{path.name}: {n} it., " + ", ".join(f"{v:.2f}" for v in share(rows, int(args[0]), int(args[1]))))
