@@ -12,7 +12,8 @@ from stablemimic_jax import math as M
 from stablemimic_jax.config import KernelConfig, ResetConfig, RewardConfig
 from stablemimic_jax.envs.env import (COMMAND_DIM, CRITIC_DIM, FRAME_DIM, GETUP_DIM, RECOVERY, TRACKING, TRANSITION,
                                  gate_target_of)
-from stablemimic_jax.envs.kernels import KERNEL_TERMS, kernel_errors, kernel_from_errors, pose_similarity, tracking_kernel
+from stablemimic_jax.envs.kernels import (KERNEL_TERMS, POSE_TERMS, SIMILARITY_FAMILIES, kernel_errors, kernel_from_errors,
+                                         pose_similarity, tracking_kernel)
 from stablemimic_jax.learning.networks import gate_obs_from_actor_obs
 from stablemimic_jax.envs.rewards import task_reward
 from stablemimic_jax.envs.sampler import BinTable, bin_probabilities, sample_frame, update_failures
@@ -90,6 +91,56 @@ def test_pose_similarity_sees_a_motionless_robot_off_the_reference():
     assert float(pose_similarity(terms, KC)) < 0.25
     _, same = tracking_kernel(ref, ref, KC, ANCHOR, True)
     assert float(pose_similarity(same, KC)) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_posture_similarity_leaves_out_only_the_body_orientations():
+    """``recovery_similarity="posture"``: the key bodies turned in place (positions and the anchor
+    kept) lose the "pose" similarity its body-orientation share and nothing of the "posture" one."""
+    ref = _pose(3)
+    turn = M.quat_from_euler(jnp.full(14, 0.7), jnp.zeros(14), jnp.full(14, -0.5))
+    a = ANCHOR
+    quat = M.quat_mul(ref["quat"], turn).at[a].set(ref["quat"][a])
+    _, terms = tracking_kernel(dict(ref, quat=quat), ref, KC, ANCHOR, True)
+    assert float(pose_similarity(terms, KC, SIMILARITY_FAMILIES["posture"])) == pytest.approx(1.0, abs=1e-5)
+    pose = float(pose_similarity(terms, KC, SIMILARITY_FAMILIES["pose"]))
+    assert pose == pytest.approx((2.0 + float(terms["body_ori"])) / 3.0, abs=1e-5) and pose < 0.75
+    assert SIMILARITY_FAMILIES["pose"] == POSE_TERMS  # the paper's pose similarity is the default reading
+
+
+def test_default_standing_pose_ends_a_recovery_only_under_the_posture_reading(env_batch, libraries):
+    """The G1 standing in its default pose against the last frame of each real fall-to-stand
+    segment: the env's terminal similarity (`G1Env._terms`) reaches the 0.75 that ends a recovery
+    under ``env.regime.recovery_similarity="posture"``, not under the literal "pose" (the subject's
+    hand and foot orientations)."""
+    import copy
+    import dataclasses
+    import mujoco
+    from stablemimic_jax.config import EnvConfig, make_config
+
+    env, get = env_batch.env, libraries[1]
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:3], d.qpos[3:7], d.qpos[7:] = [0, 0, g1.STAND_HEIGHT], [1, 0, 0, 0], g1.DEFAULT_JOINT_POS
+    mujoco.mj_forward(m, d)
+    kid = env.key_body_ids
+    zero = jnp.zeros((len(kid), 3))
+    ok = {}
+    for reading in ("pose", "posture"):
+        e = copy.copy(env)  # the session's env, its regime config's reading swapped
+        e.cfg = dataclasses.replace(EnvConfig(), regime=dataclasses.replace(
+            EnvConfig().regime, recovery_similarity=reading))
+        ends = []
+        for c in range(len(get.lengths)):
+            last = get.reference(int(get.offsets[c] + get.lengths[c] - 1))
+            yaw = M.quat_mul(M.yaw_quat(last["quat"][ANCHOR]), M.quat_conj(M.yaw_quat(jnp.asarray(d.xquat[kid[ANCHOR]]))))
+            view = dict(pos=M.quat_rotate(yaw[None], jnp.asarray(d.xpos[kid])),
+                        quat=M.quat_mul(yaw[None], jnp.asarray(d.xquat[kid])), lin_vel=zero, ang_vel=zero)
+            kern = e._terms(dict(view=view, cmd=last, get=last, get_last=last))
+            ends.append(float(kern["s_term"]) >= e.cfg.regime.terminal_similarity)
+        ok[reading] = np.mean(ends)
+    assert ok["posture"] >= 0.75 and ok["pose"] <= 0.25, ok
+    with pytest.raises(ValueError, match="env.regime.recovery_similarity must be one of 'pose', 'posture'"):
+        make_config("moe", overrides=["env.regime.recovery_similarity=body"])
 
 
 def test_kernel_errors_zero_for_identical_pose():

@@ -37,6 +37,7 @@ CHOICES = {
     "wm.command_starts_from": ("command", "tracking", "tracking_reset"),
     "wm.gate_loss_states": ("fixed", "imagined"),
     "wm.critic_from": ("all", "command"),
+    "env.regime.recovery_similarity": ("pose", "posture"),
 }
 
 
@@ -137,6 +138,11 @@ class RegimeConfig:
     recovery_timeout_s: float = 2.0      # target error persisting this long terminates
     recovery_error_similarity: float = 0.25  # pose similarity to the get-up ref below this = target error
     terminal_similarity: float = 0.75    # pose similarity to the get-up's last frame that ends recovery
+    # The families both similarities above average (`kernels.SIMILARITY_FAMILIES`): "pose" the
+    # paper's four (root height, root orientation, body positions, body orientations), "posture"
+    # without the body orientations (the subject's own hand and foot orientations, which the actor
+    # cannot see: a robot standing in the default pose scores 0.66 "pose" against a get-up's last frame).
+    recovery_similarity: str = "pose"
     transition_seconds: float = 1.5
     recovered_like_height: float = 0.8   # base height >= 0.8 x command height keeps (1, 0)
     # BeyondMimic tracking terminations.
@@ -585,6 +591,7 @@ def validate_config(cfg: TrainConfig) -> None:
               "learner": cfg.learner, "wm.optimizer": w.optimizer, "wm.expert_credit": w.expert_credit,
               "wm.command_starts_from": w.command_starts_from, "wm.critic_from": w.critic_from,
               "wm.gate_loss_states": w.gate_loss_states,
+              "env.regime.recovery_similarity": cfg.env.regime.recovery_similarity,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
                                                       "transition_coef_on", "normalizer_from")}}

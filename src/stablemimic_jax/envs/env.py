@@ -46,7 +46,7 @@ from stablemimic_jax.envs import rewards as R
 from stablemimic_jax.envs import terminations as T
 from stablemimic_jax.config import EnvConfig
 from stablemimic_jax.envs.features import lowest_geom_z, robot_geom_extent, robot_view
-from stablemimic_jax.envs.kernels import KERNEL_TERMS, pose_similarity, tracking_kernel
+from stablemimic_jax.envs.kernels import KERNEL_TERMS, SIMILARITY_FAMILIES, pose_similarity, tracking_kernel
 from stablemimic_jax.motion.library import MotionLibrary, ReferenceFrame
 from stablemimic_jax.envs.regimes import RECOVERY, REGIME_NAMES, TRACKING, TRANSITION  # noqa: F401  (re-exported)
 from stablemimic_jax.sim.physics import mjx  # imported quietly (no "Failed to import warp" without physics_impl=warp)
@@ -419,8 +419,9 @@ class G1Env:
         _, term_terms = tracking_kernel(view, ref["get_last"], kc, self.anchor_key, height_only=True)
         # Target error and terminal similarity judge the pose only: with both robot and reference
         # still, the velocity families alone would score 0.4 and hide a robot lying motionless.
+        fam = SIMILARITY_FAMILIES[self.cfg.regime.recovery_similarity]
         return dict(k_cmd=k_cmd, cmd_terms=cmd_terms, k_get=k_get,
-                    s_get=pose_similarity(get_terms, kc), s_term=pose_similarity(term_terms, kc))
+                    s_get=pose_similarity(get_terms, kc, fam), s_term=pose_similarity(term_terms, kc, fam))
 
     def _regimes(self, state: State, data, ref: dict, kern: dict) -> dict:
         """Regime switches, then terminations (BeyondMimic's, in the tracking regime only)."""

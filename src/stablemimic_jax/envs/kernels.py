@@ -10,7 +10,8 @@ bodies are moved to the robot's anchor (xy, yaw) with the reference height, so a
 offset or yawed reference is tracked in the robot's own frame. The recovery kernel
 (`height_only`) keeps only the root height for the root position, so a horizontally translated
 get-up is equally valid. The pose similarity is the weighted mean of the four pose families only
-(velocities left out), in [0, 1]: the recovery target error and terminal similarity of the env.
+(velocities left out), in [0, 1]: the recovery target error and terminal similarity of the env
+(``env.regime.recovery_similarity="posture"`` leaves out the body orientations too).
 
 Pure functions of jnp arrays, shared by the env (`env.G1Env`), the plain-MuJoCo evaluator and
 the renderer.
@@ -60,12 +61,20 @@ def kernel_from_errors(err: dict, kc: KernelConfig):
 
 
 POSE_TERMS = ("root_pos", "root_ori", "body_pos", "body_ori")
+# The pose families each reading of the recovery similarity averages (`config.RegimeConfig.
+# recovery_similarity`): "pose" the four (the paper's pose similarity, literal), "posture" all
+# but the 14 key bodies' orientations. A robot standing in the G1's default pose scores a median
+# 0.66 "pose" against the last frame of the 87 LAFAN1 get-up segments (5 of 87 reach the terminal
+# 0.75; the body orientations' term alone is 0.12: the subject's hands and feet), 0.94 "posture"
+# (`docs/cpu_dance64/getup_reach.py`).
+SIMILARITY_FAMILIES = {"pose": POSE_TERMS, "posture": ("root_pos", "root_ori", "body_pos")}
 
 
-def pose_similarity(terms: dict, kc: KernelConfig):
-    """Weighted mean of the four pose families' kernel terms, in [0, 1] (velocities left out)."""
-    total = sum(getattr(kc, f"w_{n}") for n in POSE_TERMS)
-    return sum(getattr(kc, f"w_{n}") * terms[n] for n in POSE_TERMS) / total
+def pose_similarity(terms: dict, kc: KernelConfig, families: tuple[str, ...] = POSE_TERMS):
+    """Weighted mean of the pose families' kernel terms, in [0, 1] (velocities left out);
+    ``families``: a subset of `POSE_TERMS` (`SIMILARITY_FAMILIES`)."""
+    total = sum(getattr(kc, f"w_{n}") for n in families)
+    return sum(getattr(kc, f"w_{n}") * terms[n] for n in families) / total
 
 
 def tracking_kernel(view: dict, ref: dict, kc: KernelConfig, anchor: int, height_only: bool):
