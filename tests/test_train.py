@@ -316,6 +316,35 @@ def test_nonfinite_guard_counts_in_a_row(capsys):
     assert "UPDATE SKIPPED" in RL.progress_line(7, 10, bad) and "SKIPPED" not in RL.progress_line(7, 10, good)
 
 
+def test_rollout_metrics_count_the_recovery_ends_of_down_starts_apart():
+    """``term/recovery_success_down`` / ``_timeout_down``: the recovery ends of episodes with gate
+    target (0, 1) only; a recovered-like start (target (1, 0)) counts in ``term/recovery_success``
+    alone. The progress line shows both."""
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    from stablemimic_jax.envs.terminations import TERMINATION_CAUSES
+    from stablemimic_jax.learning.common import rollout_metrics
+
+    T, B = 2, 3
+    z, zb = jnp.zeros((T, B)), jnp.zeros((T, B), bool)
+    ok = zb.at[0, 0].set(True).at[0, 1].set(True).at[1, 2].set(True)  # three successes
+    tmo = zb.at[1, 0].set(True).at[1, 1].set(True)                     # two timeouts
+    target_rec = jnp.zeros((T, B)).at[:, 1].set(1.0).at[1, 0].set(1.0)  # env 1 throughout, env 0 at t=1
+    gate_target = jnp.stack([1.0 - target_rec, target_rec], -1)
+    term = {c: zb for c in TERMINATION_CAUSES} | {"recovery_success": ok, "recovery_timeout": tmo}
+    info = dict(reward_task=z, episode_length=z, episode_return=z, failed=zb, tracking_failed=zb,
+                recovery_failed=tmo, physics_overflow=jnp.zeros((T, B), jnp.int32), start_library=jnp.ones((T, B), jnp.int32),
+                episode_tracking_return=z, termination=term, reward_terms={"tracking": z})
+    traj = SimpleNamespace(rewards=z, values=z, dones=(ok | tmo).astype(jnp.float32), regime=jnp.ones((T, B), jnp.int32),
+                           motion_weight=z, gate_target=gate_target, info=info)
+    m = {k: float(v) for k, v in rollout_metrics(traj, "mlp").items()}
+    assert (m["term/recovery_success"], m["term/recovery_timeout"]) == (3.0, 2.0)
+    assert (m["term/recovery_success_down"], m["term/recovery_timeout_down"]) == (1.0, 2.0)
+    assert "rec ok/timeout 3/2 (down 1/2)" in RL.progress_line(1, 10, m)
+
+
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_stop_signals_first_requests_a_stop_second_kills(sig):
     code = (f"import os, signal, time\n"

@@ -6,8 +6,12 @@ the first episode of each env.
 
     python docs/cpu_dance64/getup_replay.py N_ENVS STEPS [GETUP CSVs...]
 
-Extra config overrides (space-separated, as ``--set``) in the environment variable GETUP_SET,
-e.g. ``GETUP_SET="env.randomization.kp_scale=4,4"``.
+The starts below 0.8 x the command's pelvis height (``State.recovered_like`` false: down, not
+already standing) are counted apart. Extra config overrides (space-separated, as ``--set``) in the environment variable GETUP_SET,
+e.g. ``GETUP_SET="env.randomization.kp_scale=4,4"``. ``POLICY=RUN`` adds a third arm: a trained
+run's actor (its checkpoint, ``evaluation.policy.load_policy``), its mean action on the env's
+(noisy) actor observation; the env is then the run's own (its ``config.json``: motions, env
+settings), every reset a get-up.
 """
 import os
 import sys
@@ -19,7 +23,16 @@ from stablemimic_jax.paths import lafan_dir
 
 n_envs, steps = int(sys.argv[1]), int(sys.argv[2])
 getups = tuple(sys.argv[3:]) or tuple(str(p) for p in sorted(lafan_dir().glob("fallAndGetUp*.csv")))
-cfg = make_config("moe", overrides=["env.reset.recovery_fraction=1.0", *os.environ.get("GETUP_SET", "").split()], getup_motions=getups)
+overrides = ["env.reset.recovery_fraction=1.0", *os.environ.get("GETUP_SET", "").split()]
+if os.environ.get("POLICY"):  # the run's own config: its motions and env, every reset a get-up
+    import json
+    from pathlib import Path
+    from stablemimic_jax.config import apply_overrides, config_from_dict
+    d = json.loads((Path(os.environ["POLICY"]) / "config.json").read_text())
+    d.pop("run_id", None)
+    cfg = apply_overrides(config_from_dict(d), overrides)
+else:
+    cfg = make_config("moe", overrides=overrides, getup_motions=getups)
 env = G1Env(*load_libraries(cfg), cfg.env)
 get = env.get
 reset = jax.jit(jax.vmap(env.reset))
@@ -31,12 +44,18 @@ def replay_action(s):
     return (get.joint_pos[g] - env.default_pos) / env.action_scale
 
 
-for name, act in (("zero action", lambda s: jnp.zeros(env.num_joints)), ("replay of the get-up reference", replay_action)):
+arms = [("zero action", jax.vmap(lambda s: jnp.zeros(env.num_joints))), ("replay of the get-up reference", jax.vmap(replay_action))]
+if os.environ.get("POLICY"):  # a trained run (its final checkpoint): the actor's mean action, as deployed
+    from stablemimic_jax.evaluation.policy import load_policy
+    pol = load_policy(os.environ["POLICY"])
+    arms.append((f"policy {os.environ['POLICY']}", lambda s: pol._apply(s.obs)[0]))
+for name, act in arms:
     s = reset(jax.random.split(jax.random.PRNGKey(0), n_envs))
+    down = ~np.asarray(s.recovered_like)  # started below 0.8 x the command's pelvis height
     first = np.zeros(n_envs, int)  # 0 running, 1 success, 2 timeout, 3 other end
     length = np.zeros(n_envs, int)
     for t in range(steps):
-        s = vstep(s, jax.vmap(act)(s))
+        s = vstep(s, act(s))
         info = s.info
         ok, tmo, done = (np.asarray(info["termination"]["recovery_success"]), np.asarray(info["termination"]["recovery_timeout"]),
                          np.asarray(s.done) > 0)
@@ -46,4 +65,6 @@ for name, act in (("zero action", lambda s: jnp.zeros(env.num_joints)), ("replay
     k = [int(np.sum(first == i)) for i in range(4)]
     print(f"{name}: {n_envs} recovery starts, {steps} steps: success {k[1]}, timeout {k[2]}, other end {k[3]}, "
           f"still running {k[0]}; success fraction of ended {k[1] / max(k[1] + k[2], 1):.2f}; "
-          f"median steps to success {np.median(length[first == 1]) if k[1] else float('nan'):.0f}", flush=True)
+          f"median steps to success {np.median(length[first == 1]) if k[1] else float('nan'):.0f}; of the "
+          f"{int(down.sum())} starts below 0.8 x the command's pelvis height: success {int(np.sum(down & (first == 1)))}, "
+          f"timeout {int(np.sum(down & (first == 2)))}", flush=True)

@@ -93,6 +93,12 @@ def rollout_metrics(traj, actor: str) -> dict:
     # Why episodes ended (and recovery successes), counted over the rollout.
     for cause, flag in info["termination"].items():
         m[f"term/{cause}"] = jnp.sum(flag.astype(jnp.float32))
+    # The same two recovery ends of the recovery episodes that started down: gate target (0, 1),
+    # i.e. not a recovered-like reset (`G1Env.reset`), which starts standing and may succeed on
+    # its first step (the share of those is what `term/recovery_success` counted untrained).
+    down = traj.gate_target[..., 1] > 0.5
+    for cause in ("recovery_success", "recovery_timeout"):
+        m[f"term/{cause}_down"] = jnp.sum((info["termination"][cause] & down).astype(jnp.float32))
     # Every reward term's mean per step (x dt already), overall and per regime.
     for term, value in info["reward_terms"].items():
         m[f"reward/{term}"] = jnp.mean(value)

@@ -1,0 +1,94 @@
+"""The measurement record of README "Can a get-up succeed at all?": the LAFAN1 get-up segments
+replayed open loop in plain MuJoCo from their first (landed) frame, the reference's next-frame
+joint positions as the position actuators' targets, at scaled PD gains and force limits.
+
+    python docs/cpu_dance64/getup_torque.py [KP_SCALE:FORCE_SCALE ...] [--segments N]
+
+Default arms 1:1 (the G1 as trained: BeyondMimic's gains, the effort limits), 4:1, 16:1, 4:10,
+16:10, 64:10. Damping is scaled by sqrt(KP_SCALE) (the same damping ratio). Each trial runs the
+segment's duration plus the 2.0-s recovery timeout, no noise, no randomization. Per arm: how many
+trials stand (pelvis >= 0.8 x the default pose's standing height with the torso upright, up-axis
+z >= 0.9, for 0.5 s), the peak pelvis height, and the share of the (substep, joint) samples whose
+actuator force sits at its limit, with the joints most often at it.
+"""
+import sys
+
+import mujoco
+import numpy as np
+
+from stablemimic_jax import math as M
+from stablemimic_jax.config import make_config
+from stablemimic_jax.envs.features import lowest_geom_z, robot_geom_extent
+from stablemimic_jax.learning.common import load_libraries
+from stablemimic_jax.paths import lafan_dir
+from stablemimic_jax.robots import get_robot
+
+args = sys.argv[1:]
+nseg = None
+if "--segments" in args:
+    i = args.index("--segments")
+    nseg, args = int(args[i + 1]), args[:i] + args[i + 2:]
+arms = [tuple(float(v) for v in a.split(":")) for a in args] or [(1, 1), (4, 1), (16, 1), (4, 10), (16, 10), (64, 10)]
+getups = tuple(str(p) for p in sorted(lafan_dir().glob("fallAndGetUp*.csv")))
+cfg = make_config("moe", getup_motions=getups)
+_, get = load_libraries(cfg)
+robot = get_robot(cfg.env.robot)
+root = robot.root_key
+off, lens = np.asarray(get.offsets), np.asarray(get.lengths)
+jp, jv = np.asarray(get.joint_pos), np.asarray(get.joint_vel)
+kb = np.asarray(get.key_body_ids)
+bp, bq = np.asarray(get.body_pos_w)[:, kb], np.asarray(get.body_quat_w)[:, kb]
+bl, ba = np.asarray(get.body_lin_vel_w)[:, kb], np.asarray(get.body_ang_vel_w)[:, kb]
+segs = range(len(lens)) if nseg is None else np.linspace(0, len(lens) - 1, nseg).astype(int)
+stand_h = 0.8 * robot.stand_height
+n_sub = robot.n_substeps
+torso = None
+
+
+def trial(m, d, c):
+    g = int(off[c])
+    mujoco.mj_resetData(m, d)
+    d.qpos[:3], d.qpos[3:7], d.qpos[7:] = bp[g, root], bq[g, root], jp[g]
+    d.qvel[:3] = bl[g, root]
+    d.qvel[3:6] = np.asarray(M.quat_rotate_inv(bq[g, root], ba[g, root]))
+    d.qvel[6:] = jv[g]
+    mujoco.mj_kinematics(m, d)
+    geoms, rad, half = robot_geom_extent(m, robot.floor_geom)
+    low = lowest_geom_z(d.geom_xpos[geoms, 2], d.geom_xmat[geoms][:, 8], rad, half)  # the env's reset lift
+    d.qpos[2] += max(0.0, 0.002 - low.min())
+    mujoco.mj_forward(m, d)
+    steps = int(lens[c]) + int(round(cfg.env.regime.recovery_timeout_s / robot.control_dt))
+    peak, run, stood = 0.0, 0, False
+    sat = np.zeros(m.nu)
+    for t in range(steps):
+        d.ctrl[:] = jp[g + min(t + 1, int(lens[c]) - 1)]
+        for _ in range(n_sub):
+            mujoco.mj_step(m, d)
+            sat += np.abs(d.actuator_force) >= 0.99 * m.actuator_forcerange[:, 1]
+        h = d.qpos[2]
+        up = d.xmat[torso].reshape(3, 3)[2, 2]
+        peak = max(peak, h)
+        run = run + 1 if (h >= stand_h and up >= 0.9) else 0
+        stood = stood or run >= int(0.5 / robot.control_dt)
+        if not np.all(np.isfinite(d.qpos)):
+            break
+    return stood, peak, sat, steps * n_sub
+
+
+for kp_s, f_s in arms:
+    m = robot.mj_model()
+    torso = m.body(robot.anchor_body).id
+    m.actuator_gainprm[:, 0] *= kp_s
+    m.actuator_biasprm[:, 1] *= kp_s
+    m.actuator_biasprm[:, 2] *= np.sqrt(kp_s)
+    m.actuator_forcerange[:] *= f_s
+    d = mujoco.MjData(m)
+    res = [trial(m, d, c) for c in segs]
+    stood = sum(r[0] for r in res)
+    peaks = np.array([r[1] for r in res])
+    sat = sum(r[2] for r in res)
+    samples = sum(r[3] for r in res)
+    top = np.argsort(-sat)[:4]
+    print(f"kp x{kp_s:g}, force limit x{f_s:g}: stood {stood} of {len(res)}; peak pelvis median {np.median(peaks):.2f} m "
+          f"(standing: {stand_h:.2f}); at the force limit {sat.sum() / (samples * m.nu):.3f} of the samples, most: "
+          + ", ".join(f"{m.actuator(int(j)).name} {sat[j] / samples:.2f}" for j in top), flush=True)
