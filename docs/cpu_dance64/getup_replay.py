@@ -11,7 +11,7 @@ already standing) are counted apart. Extra config overrides (space-separated, as
 e.g. ``GETUP_SET="env.randomization.kp_scale=4,4"``. ``POLICY=RUN`` adds a third arm: a trained
 run's actor (its checkpoint, ``evaluation.policy.load_policy``), its mean action on the env's
 (noisy) actor observation; the env is then the run's own (its ``config.json``: motions, env
-settings), every reset a get-up.
+settings), every reset a get-up; ``ONLY_POLICY=1`` runs that arm alone.
 """
 import os
 import sys
@@ -49,6 +49,8 @@ if os.environ.get("POLICY"):  # a trained run (its final checkpoint): the actor'
     from stablemimic_jax.evaluation.policy import load_policy
     pol = load_policy(os.environ["POLICY"])
     arms.append((f"policy {os.environ['POLICY']}", lambda s: pol._apply(s.obs)[0]))
+    if os.environ.get("ONLY_POLICY"):  # skip the two untrained arms
+        arms = arms[2:]
 for name, act in arms:
     s = reset(jax.random.split(jax.random.PRNGKey(0), n_envs))
     down = ~np.asarray(s.recovered_like)  # started below 0.8 x the command's pelvis height
