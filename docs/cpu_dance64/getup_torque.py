@@ -2,10 +2,11 @@
 replayed open loop in plain MuJoCo from their first (landed) frame, the reference's next-frame
 joint positions as the position actuators' targets, at scaled PD gains and force limits.
 
-    python docs/cpu_dance64/getup_torque.py [KP_SCALE:FORCE_SCALE ...] [--segments N]
+    python docs/cpu_dance64/getup_torque.py [KP_SCALE:FORCE_SCALE[:ASSIST] ...] [--segments N]
 
 Default arms 1:1 (the G1 as trained: BeyondMimic's gains, the effort limits), 4:1, 16:1, 4:10,
-16:10, 64:10. Damping is scaled by sqrt(KP_SCALE) (the same damping ratio). Each trial runs the
+16:10, 64:10. ASSIST (default 0) adds an upward force of that fraction of the robot's weight at
+the torso, all trial long (HoST's assisting force, fixed instead of annealed). Damping is scaled by sqrt(KP_SCALE) (the same damping ratio). Each trial runs the
 segment's duration plus the 2.0-s recovery timeout, no noise, no randomization. Per arm: how many
 trials stand (pelvis >= 0.8 x the default pose's standing height with the torso upright, up-axis
 z >= 0.9, for 0.5 s), the peak pelvis height, and the share of the (substep, joint) samples whose
@@ -28,7 +29,7 @@ nseg = None
 if "--segments" in args:
     i = args.index("--segments")
     nseg, args = int(args[i + 1]), args[:i] + args[i + 2:]
-arms = [tuple(float(v) for v in a.split(":")) for a in args] or [(1, 1), (4, 1), (16, 1), (4, 10), (16, 10), (64, 10)]
+arms = [(tuple(float(v) for v in a.split(":")) + (0.0,))[:3] for a in args] or [(1, 1, 0), (4, 1, 0), (16, 1, 0), (4, 10, 0), (16, 10, 0), (64, 10, 0)]
 getups = tuple(str(p) for p in sorted(lafan_dir().glob("fallAndGetUp*.csv")))
 cfg = make_config("moe", getup_motions=getups)
 _, get = load_libraries(cfg)
@@ -45,7 +46,7 @@ n_sub = robot.n_substeps
 torso = None
 
 
-def trial(m, d, c):
+def trial(m, d, c, assist=0.0):
     g = int(off[c])
     mujoco.mj_resetData(m, d)
     d.qpos[:3], d.qpos[3:7], d.qpos[7:] = bp[g, root], bq[g, root], jp[g]
@@ -57,6 +58,7 @@ def trial(m, d, c):
     low = lowest_geom_z(d.geom_xpos[geoms, 2], d.geom_xmat[geoms][:, 8], rad, half)  # the env's reset lift
     d.qpos[2] += max(0.0, 0.002 - low.min())
     mujoco.mj_forward(m, d)
+    d.xfrc_applied[torso, 2] = assist * float(np.sum(m.body_mass)) * -m.opt.gravity[2]
     steps = int(lens[c]) + int(round(cfg.env.regime.recovery_timeout_s / robot.control_dt))
     peak, run, stood = 0.0, 0, False
     sat = np.zeros(m.nu)
@@ -75,7 +77,7 @@ def trial(m, d, c):
     return stood, peak, sat, steps * n_sub
 
 
-for kp_s, f_s in arms:
+for kp_s, f_s, assist in arms:
     m = robot.mj_model()
     torso = m.body(robot.anchor_body).id
     m.actuator_gainprm[:, 0] *= kp_s
@@ -83,12 +85,12 @@ for kp_s, f_s in arms:
     m.actuator_biasprm[:, 2] *= np.sqrt(kp_s)
     m.actuator_forcerange[:] *= f_s
     d = mujoco.MjData(m)
-    res = [trial(m, d, c) for c in segs]
+    res = [trial(m, d, c, assist) for c in segs]
     stood = sum(r[0] for r in res)
     peaks = np.array([r[1] for r in res])
     sat = sum(r[2] for r in res)
     samples = sum(r[3] for r in res)
     top = np.argsort(-sat)[:4]
-    print(f"kp x{kp_s:g}, force limit x{f_s:g}: stood {stood} of {len(res)}; peak pelvis median {np.median(peaks):.2f} m "
+    print(f"kp x{kp_s:g}, force limit x{f_s:g}" + (f", assist {assist:g} x weight" if assist else "") + f": stood {stood} of {len(res)}; peak pelvis median {np.median(peaks):.2f} m "
           f"(standing: {stand_h:.2f}); at the force limit {sat.sum() / (samples * m.nu):.3f} of the samples, most: "
           + ", ".join(f"{m.actuator(int(j)).name} {sat[j] / samples:.2f}" for j in top), flush=True)
