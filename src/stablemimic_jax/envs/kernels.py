@@ -65,7 +65,7 @@ POSE_TERMS = ("root_pos", "root_ori", "body_pos", "body_ori")
 # recovery_similarity`): "pose" the four (the paper's pose similarity, literal), "posture" all
 # but the 14 key bodies' orientations. A robot standing in the G1's default pose scores a median
 # 0.66 "pose" against the last frame of the 87 LAFAN1 get-up segments (5 of 87 reach the terminal
-# 0.75; the body orientations' term alone is 0.12: the subject's hands and feet), 0.94 "posture"
+# 0.75; the body orientations' term alone is 0.12: the subject's hands and feet), 0.93 "posture"
 # (`docs/cpu_dance64/getup_reach.py`).
 SIMILARITY_FAMILIES = {"pose": POSE_TERMS, "posture": ("root_pos", "root_ori", "body_pos")}
 
