@@ -17,10 +17,11 @@ import sys
 import mujoco
 import numpy as np
 
-from stablemimic_jax import math as M
 from stablemimic_jax.config import make_config
-from stablemimic_jax.envs.features import lowest_geom_z, robot_geom_extent
-from stablemimic_jax.learning.common import load_libraries
+from stablemimic_jax.evaluation.policy import ZeroPolicy
+from stablemimic_jax.evaluation.protocol import Reference
+from stablemimic_jax.evaluation.runner import Runner
+from stablemimic_jax.motion.library import load_motions, segment_getups
 from stablemimic_jax.paths import lafan_dir
 from stablemimic_jax.robots import get_robot
 
@@ -32,38 +33,23 @@ if "--segments" in args:
 arms = [(tuple(float(v) for v in a.split(":")) + (0.0,))[:3] for a in args] or [(1, 1, 0), (4, 1, 0), (16, 1, 0), (4, 10, 0), (16, 10, 0), (64, 10, 0)]
 getups = tuple(str(p) for p in sorted(lafan_dir().glob("fallAndGetUp*.csv")))
 cfg = make_config("moe", getup_motions=getups)
-_, get = load_libraries(cfg)
 robot = get_robot(cfg.env.robot)
-root = robot.root_key
-off, lens = np.asarray(get.offsets), np.asarray(get.lengths)
-jp, jv = np.asarray(get.joint_pos), np.asarray(get.joint_vel)
-kb = np.asarray(get.key_body_ids)
-bp, bq = np.asarray(get.body_pos_w)[:, kb], np.asarray(get.body_quat_w)[:, kb]
-bl, ba = np.asarray(get.body_lin_vel_w)[:, kb], np.asarray(get.body_ang_vel_w)[:, kb]
-segs = range(len(lens)) if nseg is None else np.linspace(0, len(lens) - 1, nseg).astype(int)
+refs = [Reference.from_motion(s, robot) for s in segment_getups(load_motions(list(getups)), robot)[0]]
+segs = range(len(refs)) if nseg is None else np.linspace(0, len(refs) - 1, nseg).astype(int)
 stand_h = 0.8 * robot.stand_height
 n_sub = robot.n_substeps
-torso = None
 
 
-def trial(m, d, c, assist=0.0):
-    g = int(off[c])
-    mujoco.mj_resetData(m, d)
-    d.qpos[:3], d.qpos[3:7], d.qpos[7:] = bp[g, root], bq[g, root], jp[g]
-    d.qvel[:3] = bl[g, root]
-    d.qvel[3:6] = np.asarray(M.quat_rotate_inv(bq[g, root], ba[g, root]))
-    d.qvel[6:] = jv[g]
-    mujoco.mj_kinematics(m, d)
-    geoms, rad, half = robot_geom_extent(m, robot.floor_geom)
-    low = lowest_geom_z(d.geom_xpos[geoms, 2], d.geom_xmat[geoms][:, 8], rad, half)  # the env's reset lift
-    d.qpos[2] += max(0.0, 0.002 - low.min())
-    mujoco.mj_forward(m, d)
+def trial(runner, c, assist=0.0):
+    m, d, ref = runner.model, runner.data, refs[c]
+    torso = runner.torso_body
+    runner.set_state(ref, 0)  # the evaluator's start from a reference frame (the env's reset lift)
     d.xfrc_applied[torso, 2] = assist * float(np.sum(m.body_mass)) * -m.opt.gravity[2]
-    steps = int(lens[c]) + int(round(cfg.env.regime.recovery_timeout_s / robot.control_dt))
+    steps = ref.length + int(round(cfg.env.regime.recovery_timeout_s / robot.control_dt))
     peak, run, stood = 0.0, 0, False
     sat = np.zeros(m.nu)
     for t in range(steps):
-        d.ctrl[:] = jp[g + min(t + 1, int(lens[c]) - 1)]
+        d.ctrl[:] = ref.joint_pos[min(t + 1, ref.length - 1)]
         for _ in range(n_sub):
             mujoco.mj_step(m, d)
             sat += np.abs(d.actuator_force) >= 0.99 * m.actuator_forcerange[:, 1]
@@ -79,13 +65,12 @@ def trial(m, d, c, assist=0.0):
 
 for kp_s, f_s, assist in arms:
     m = robot.mj_model()
-    torso = m.body(robot.anchor_body).id
     m.actuator_gainprm[:, 0] *= kp_s
     m.actuator_biasprm[:, 1] *= kp_s
     m.actuator_biasprm[:, 2] *= np.sqrt(kp_s)
     m.actuator_forcerange[:] *= f_s
-    d = mujoco.MjData(m)
-    res = [trial(m, d, c, assist) for c in segs]
+    runner = Runner(ZeroPolicy(robot), model=m, robot=robot)
+    res = [trial(runner, c, assist) for c in segs]
     stood = sum(r[0] for r in res)
     peaks = np.array([r[1] for r in res])
     sat = sum(r[2] for r in res)
