@@ -276,6 +276,45 @@ def test_reset_perturbations_inside_ranges(env_batch, libraries):
         assert float(jnp.min(env._geom_lowest_z(s.data))) >= rr.floor_margin - 1e-4
 
 
+def test_assist_curriculum_lifts_the_torso_and_its_level_outlives_the_episode(env_batch):
+    """``env.regime.assist_weight`` (HoST's pulling force): a down-start recovery step gets an
+    upward torso force of level x assist_weight x the robot's weight. Robots 1 m in the air (no
+    contact) see their centre of mass accelerate upward by that share of g against the same step.
+    The level outlives an episode's end (the reset keeps it); a down-start success lowers it by
+    ``assist_step``, a time-out raises it, a recovered-like start leaves it; off, it is 0."""
+    import copy
+    import dataclasses
+    from types import SimpleNamespace
+    from stablemimic_jax.config import EnvConfig, make_config
+
+    env = env_batch.env
+    rg = dataclasses.replace(EnvConfig().regime, assist_weight=0.5, assist_step=0.05)
+    on = copy.copy(env)  # the session's env with the curriculum on
+    on.cfg = dataclasses.replace(EnvConfig(), regime=rg)
+    s0 = env_batch.state0
+    assert np.all(np.asarray(s0.assist) == 0.0)  # off: level 0, no force
+    steps = jnp.array([0, 0, env.horizon - 1, env.horizon - 1], jnp.int32)  # envs 2, 3 end on this step
+    s = s0.replace(data=s0.data.replace(qpos=s0.data.qpos.at[:, 2].add(1.0), qvel=jnp.zeros_like(s0.data.qvel)),
+                   regime=jnp.full(BATCH, RECOVERY, jnp.int32), recovered_like=jnp.zeros(BATCH, bool),
+                   steps=steps, err_steps=jnp.zeros(BATCH, jnp.int32), assist=jnp.full(BATCH, 0.5))
+    zero = jnp.zeros((BATCH, 29))
+    out_on = jax.jit(jax.vmap(on.step, in_axes=(0, 0, None)))(s, zero, env_batch.sampler)
+    out_off = env_batch.step(s, zero, env_batch.sampler)
+    np.testing.assert_allclose(np.asarray(out_on.info["assist_share"]), 0.25, rtol=1e-6)
+    # no contact: the centre of mass rises by a h^2 (1 + 2 + ... + n) over the n semi-implicit substeps
+    n, h = env.n_substeps, env.mj_model.opt.timestep
+    dz = np.asarray(out_on.data.subtree_com[:2, 0, 2] - out_off.data.subtree_com[:2, 0, 2])
+    np.testing.assert_allclose(dz, 0.25 * 9.81 * h * h * n * (n + 1) / 2, rtol=0.05)
+    assert np.all(np.asarray(out_on.done)[2:] == 1) and np.all(np.asarray(out_on.done)[:2] == 0)
+    np.testing.assert_allclose(np.asarray(out_on.assist), 0.5, rtol=1e-6)  # not the fresh reset's 1.0
+    # the level rule itself: success down, time-out up, clipped to [0, 1], recovered-like untouched
+    st = SimpleNamespace(assist=jnp.array([0.5, 0.02, 0.99, 0.5]), recovered_like=jnp.array([False, False, False, True]))
+    lvl = on._assist_level(st, jnp.array([True, True, False, True]), jnp.array([False, False, True, False]))
+    np.testing.assert_allclose(np.asarray(lvl), [0.45, 0.0, 1.0, 0.5], rtol=1e-6)
+    with pytest.raises(ValueError, match="env.regime.assist_weight must be in"):
+        make_config("moe", overrides=["env.regime.assist_weight=-1"])
+
+
 def test_random_steps_stay_finite_and_do_not_recompile(env_batch):
     s = env_batch.state0
     key = jax.random.PRNGKey(5)

@@ -336,13 +336,18 @@ def test_rollout_metrics_count_the_recovery_ends_of_down_starts_apart():
     term = {c: zb for c in TERMINATION_CAUSES} | {"recovery_success": ok, "recovery_timeout": tmo}
     info = dict(reward_task=z, episode_length=z, episode_return=z, failed=zb, tracking_failed=zb,
                 recovery_failed=tmo, physics_overflow=jnp.zeros((T, B), jnp.int32), start_library=jnp.ones((T, B), jnp.int32),
-                episode_tracking_return=z, termination=term, reward_terms={"tracking": z})
+                episode_tracking_return=z, termination=term, reward_terms={"tracking": z},
+                assist_level=jnp.full((T, B), 0.5), assist_share=0.2 * target_rec)
     traj = SimpleNamespace(rewards=z, values=z, dones=(ok | tmo).astype(jnp.float32), regime=jnp.ones((T, B), jnp.int32),
                            motion_weight=z, gate_target=gate_target, info=info)
     m = {k: float(v) for k, v in rollout_metrics(traj, "mlp").items()}
     assert (m["term/recovery_success"], m["term/recovery_timeout"]) == (3.0, 2.0)
     assert (m["term/recovery_success_down"], m["term/recovery_timeout_down"]) == (1.0, 2.0)
     assert "rec ok/timeout 3/2 (down 1/2)" in RL.progress_line(1, 10, m)
+    # the assist curriculum's metrics: the mean level, the force share on down recovery steps
+    assert m["assist/level"] == 0.5 and abs(m["assist/share_down"] - 0.2) < 1e-6
+    assert "(down 1/2) assist 0.50" in RL.progress_line(1, 10, m)
+    assert "assist" not in RL.progress_line(1, 10, {**m, "assist/level": 0.0})  # off: not shown
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])

@@ -145,6 +145,14 @@ class RegimeConfig:
     recovery_similarity: str = "pose"
     transition_seconds: float = 1.5
     recovered_like_height: float = 0.8   # base height >= 0.8 x command height keeps (1, 0)
+    # Assist curriculum (HoST's upward pulling force; not in the paper; 0 = off, the paper): in the
+    # recovery regime of a down start (gate target (0, 1)) an upward force of level x assist_weight
+    # x the robot's nominal weight acts at the torso. Each env keeps its own level: 1 at the start
+    # of training, assist_step lower after each of its down-start recovery successes, assist_step
+    # higher after each time-out, in [0, 1] (so it settles where half the get-ups succeed, and
+    # reaches 0 once they succeed unaided). Training only: evaluation and deployment have no force.
+    assist_weight: float = 0.0
+    assist_step: float = 0.05
     # BeyondMimic tracking terminations.
     anchor_height_error: float = 0.25
     anchor_gravity_error: float = 0.8
@@ -614,6 +622,11 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append("no command motions given")
     if not cfg.getup_motions:
         errs.append("no get-up motions given")
+    rg = cfg.env.regime
+    if not 0.0 <= rg.assist_weight <= 2.0:
+        errs.append(f"env.regime.assist_weight must be in [0, 2] (a share of the robot's weight), got {rg.assist_weight}")
+    if not 0.0 < rg.assist_step <= 1.0:
+        errs.append(f"env.regime.assist_step must be in (0, 1], got {rg.assist_step}")
     rf = cfg.env.reset.recovery_fraction
     if not 0.0 <= rf <= 1.0:
         errs.append(f"env.reset.recovery_fraction must be in [0, 1], got {rf}")

@@ -4,7 +4,8 @@ The robot is a `robots.RobotSpec` (default the config's ``env.robot``, `robots.g
 (`obs.make_layout(robot, config.history)`), the physics `physics` (MJX, `EnvConfig.physics_impl`).
 
 Step order (`step`, one named phase each, as mjlab documents its step order):
-  1. physics       action -> joint targets (default + scale * a) -> n MJX substeps -> kinematics
+  1. physics       push; assist force (`assist_share`); action -> joint targets (default + scale * a)
+                   -> n MJX substeps -> kinematics
   2. references    live command and hidden get-up reference advance one frame
   3. terms         Gaussian-kernel terms and pose similarities on the successor state
   4. regimes       regime switches (tracking / recovery / transition) and terminations
@@ -17,6 +18,9 @@ Regimes (the paper's names):
   RECOVERY    reward lambda_get * K_get on the hidden get-up reference (root height only for
               position); the command term is zero. Target error persisting 2.0 s terminates.
               Terminal similarity to the get-up's last frame starts the transition.
+              Optional assist curriculum (HoST's pulling force, `RegimeConfig.assist_weight`):
+              an upward force at the torso of a down start, each env's level falling with its
+              successes and rising with its time-outs.
   TRANSITION  1.5 s; reward alpha_t * lambda_trans * K_cmd, the command first re-aligned
               horizontally to the recovered pose (command yaw and local motion kept).
 
@@ -95,6 +99,7 @@ class State:
     push_countdown: jax.Array  # () int32
     rand: Randomization
     start_library: jax.Array  # () int32 0: command (tracking reset), 1: get-up (recovery reset)
+    assist: jax.Array        # () this env's assist-curriculum level in [0, 1], kept across resets (0: off)
     ep_return: jax.Array
     ep_track: jax.Array      # () normalized tracking kernel K_cmd / sum(w) summed over the tracking-regime steps
     ep_budget: jax.Array     # () int32 steps this episode could last (horizon, or the command's frames left)
@@ -158,6 +163,8 @@ class G1Env:
         self.robot_geoms, self.geom_radius, self.geom_half = robot_geom_extent(m, robot.floor_geom)
         assert len(self.robot_geoms) == self.layout.critic_size_of("floor_contact"), "layout / MJCF geom count"
         self.torso_body = m.body(robot.anchor_body).id
+        # the robot's nominal weight (N), the unit of the assist curriculum's force
+        self.robot_weight = float(np.sum(m.body_mass) * abs(m.opt.gravity[2]))
         rr = config.reset
         fpb = max(1, int(round(rr.bin_seconds * command.fps)))
         self.cmd_bins = BinTable.build(command.offsets, command.lengths, fpb)
@@ -281,6 +288,7 @@ class G1Env:
             get_frame=get_frame, align_xy=align, steps=zero, err_steps=zero, trans_steps=zero,
             recovered_like=recovered_like, last_action=jnp.zeros(self.num_joints), push_countdown=push, rand=rand,
             start_library=is_recovery.astype(jnp.int32),
+            assist=jnp.asarray(1.0 if cfg.regime.assist_weight > 0.0 else 0.0, jnp.float32),
             ep_return=jnp.zeros(()), ep_track=jnp.zeros(()),
             ep_budget=jnp.minimum(self.horizon, self.cmd.lengths[cmd_clip] - 1 - cmd_frame).astype(jnp.int32),
             rng=ks[6], reward=jnp.zeros(()), done=jnp.zeros(()),
@@ -392,11 +400,30 @@ class G1Env:
                                        state.push_countdown - 1)
         else:
             push_countdown = state.push_countdown
+        if cfg.regime.assist_weight > 0.0:  # the assist curriculum's upward force at the torso (N)
+            up = self.assist_share(state.regime, state.recovered_like, state.assist) * self.robot_weight
+            data = data.replace(xfrc_applied=data.xfrc_applied.at[self.torso_body, 2].set(up))
         action = jnp.clip(action, -cfg.action_clip, cfg.action_clip)
         data = data.replace(ctrl=self.default_pos + self.action_scale * action)
         data = P.step(model, data, self.n_substeps)
         data = P.positions_and_velocities(model, data)  # xpos/cvel of the new state, as the evaluator
         return data, action, push_countdown
+
+    def assist_share(self, regime, recovered_like, level):
+        """The assist curriculum's upward force at the torso as a share of the robot's weight:
+        level x ``assist_weight`` in the recovery regime of a down start, else 0."""
+        on = (regime == RECOVERY) & ~recovered_like
+        return jnp.where(on, level * self.cfg.regime.assist_weight, 0.0)
+
+    def _assist_level(self, state: State, recovered, recovery_failed):
+        """The env's next assist level: ``assist_step`` down after a down-start recovery success,
+        up after a time-out, in [0, 1]; 0 with the curriculum off."""
+        rg = self.cfg.regime
+        if rg.assist_weight <= 0.0:
+            return state.assist
+        down = ~state.recovered_like
+        delta = rg.assist_step * ((recovery_failed & down).astype(jnp.float32) - (recovered & down).astype(jnp.float32))
+        return jnp.clip(state.assist + delta, 0.0, 1.0)
 
     def _references(self, state: State, data) -> dict:
         """The live command and the hidden get-up reference both advance one frame; rewards are
@@ -449,7 +476,9 @@ class G1Env:
         timeout = (steps >= self.horizon) | (ref["cmd_frame"] >= ref["cmd_len"] - 1)
         done = failed | timeout
         truncation = timeout & ~failed
+        assist = self._assist_level(state, recovered, recovery_failed)
         return dict(err_steps=err_steps, recovery_failed=recovery_failed, recovered=recovered, new_align=new_align,
+                    assist=assist,
                     trans_steps=trans_steps, new_regime=new_regime, in_track=in_track, tracking_ends=ends,
                     tracking_failed=tracking_failed, nan=nan, failed=failed,
                     steps=steps, timeout=timeout, done=done, truncation=truncation)
@@ -479,7 +508,7 @@ class G1Env:
         nxt = state.replace(data=data, regime=reg["new_regime"], cmd_frame=ref["cmd_frame"],
                             get_frame=ref["get_frame"], align_xy=reg["new_align"], steps=reg["steps"],
                             err_steps=reg["err_steps"], trans_steps=reg["trans_steps"], last_action=action,
-                            push_countdown=push_countdown,
+                            push_countdown=push_countdown, assist=reg["assist"],
                             ep_track=state.ep_track + jnp.where(state.regime == TRACKING, kern["k_cmd"], 0.0)
                             / self.cfg.rewards.kernel.total_weight)
         frame_a, frame_c, crit = self._observe(nxt, k_obs)
@@ -509,6 +538,9 @@ class G1Env:
             # steps / the steps it could have lasted; 1 = the whole command tracked perfectly
             episode_tracking_return=nxt.ep_track / jnp.maximum(state.ep_budget, 1),
             start_library=state.start_library,
+            # the assist curriculum: this env's level, and the force share acting during the step
+            assist_level=state.assist,
+            assist_share=self.assist_share(state.regime, state.recovered_like, state.assist),
             # MuJoCo Warp budget overflow bits of this step's substeps (0 under jax; physics.py)
             physics_overflow=P.overflow(data),
             # the successor's critic obs before any auto-reset: a time-out bootstraps from it
@@ -525,7 +557,7 @@ class G1Env:
         fresh = fresh.replace(info=info)
         # The physics state merges through `physics.where` (warp's shared contact table).
         out = jax.tree.map(lambda r, s: jnp.where(done, r, s), fresh.replace(data=None), nxt.replace(data=None))
-        out = out.replace(data=P.where(done, fresh.data, nxt.data))
+        out = out.replace(data=P.where(done, fresh.data, nxt.data), assist=nxt.assist)  # the level outlives episodes
         return out.replace(reward=reward, done=done.astype(jnp.float32),
                            truncation=truncation.astype(jnp.float32))
 
@@ -540,5 +572,6 @@ class G1Env:
                     termination={n: b for n in TERMINATION_CAUSES}, sampler_library=i, sampler_bin=i,
                     **terms, gate_target=jnp.array([1.0, 0.0]), regime=i,
                     is_transition=b, recovered=b, recovery_failed=b, tracking_failed=b, failed=b, timeout=b,
-                    episode_length=i, episode_return=f, episode_tracking_return=f, start_library=i, physics_overflow=i,
+                    episode_length=i, episode_return=f, episode_tracking_return=f, start_library=i,
+                    assist_level=f, assist_share=f, physics_overflow=i,
                     final_critic_obs=jnp.zeros(self.layout.critic_size))

@@ -55,7 +55,7 @@ def normalizer_weights(cfg: TrainConfig, regime: jax.Array) -> jax.Array | None:
 # The env ``info`` entries a rollout keeps (the rest is dropped inside the scan).
 INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "episode_return",
              "episode_tracking_return", "start_library", "reward_task", "reward_terms", "termination",
-             "sampler_library", "sampler_bin", "physics_overflow")
+             "sampler_library", "sampler_bin", "physics_overflow", "assist_level", "assist_share")
 
 
 # Metric means over an empty mask (no finished episode, no sample of a regime) are NaN: "nothing
@@ -99,6 +99,10 @@ def rollout_metrics(traj, actor: str) -> dict:
     down = traj.gate_target[..., 1] > 0.5
     for cause in ("recovery_success", "recovery_timeout"):
         m[f"term/{cause}_down"] = jnp.sum((info["termination"][cause] & down).astype(jnp.float32))
+    # The assist curriculum (`env.regime.assist_weight`; 0 when off): the envs' mean level, and the
+    # upward force (share of the robot's weight) on the down-start recovery steps.
+    m["assist/level"] = jnp.mean(info["assist_level"])
+    m["assist/share_down"] = _mean_or_nan(info["assist_share"], down & (traj.regime == RECOVERY))
     # Every reward term's mean per step (x dt already), overall and per regime.
     for term, value in info["reward_terms"].items():
         m[f"reward/{term}"] = jnp.mean(value)

@@ -70,7 +70,7 @@ from stablemimic_jax.sim import physics as P
 # and the observation producers read. The physics state is rebuilt by kinematics (`expand_state`).
 STATE_FIELDS = ("actor_hist", "critic_hist", "regime", "cmd_clip", "cmd_frame", "get_clip", "get_frame",
                 "align_xy", "steps", "err_steps", "trans_steps", "recovered_like", "last_action",
-                "push_countdown", "rand", "start_library", "ep_track", "ep_budget")
+                "push_countdown", "rand", "start_library", "assist", "ep_track", "ep_budget")
 # The MoE actor's outputs the gate losses read (`losses.gate_losses`).
 GATE_AUX = ("gate_logits", "gate_weights", "expert_means")
 
@@ -306,7 +306,8 @@ class WMTrainer:
         self.kin_model = P.put_model(env.mj_model, impl="jax")
         self.kin_data0 = P.make_data(self.kin_model, env.mj_model)
         self.nq, self.nv, self.nj = env.mj_model.nq, env.mj_model.nv, env.num_joints
-        self.context_dim = 6  # features.randomization
+        # features.randomization, then (assist curriculum on) the assist force's share of the weight
+        self.context_dim = 6 + (1 if cfg.env.regime.assist_weight > 0.0 else 0)
         self.model_net = WorldModel(tuple(w.model_hidden), self.nv)
         self.feature_dim = 1 + 3 + 3 + 3 + 3 * self.nj + self.context_dim
         self.change_dim = 3 + 3 + self.nj + self.nv
@@ -373,8 +374,14 @@ class WMTrainer:
         return jax.eval_shape(self._init_fn, jax.random.PRNGKey(0))
 
     # ------------------------------------------------------------------ kinematic states
-    def _context(self, rand):
-        return F.randomization(dict(rand=rand))
+    def _context(self, s):
+        """The world model's context of one env state (a `compact_state`):
+        its randomization, and with the assist curriculum on the force share acting in the step."""
+        ctx = F.randomization(dict(rand=s["rand"]))
+        if self.context_dim == ctx.shape[-1]:
+            return ctx
+        share = self.env.assist_share(s["regime"], s["recovered_like"], s["assist"])
+        return jnp.concatenate([ctx, share[None]])
 
     def kinematic_data(self, rand, qpos, qvel):
         """MJX data of one env at (qpos, qvel): poses and velocities by forward kinematics
@@ -448,7 +455,7 @@ class WMTrainer:
         nxt_q = jnp.concatenate([s["qpos"][1:], last_state.data.qpos[None]])
         nxt_v = jnp.concatenate([s["qvel"][1:], last_state.data.qvel[None]])
         real = 1.0 - stored["done"]  # a done step's successor is a reset, not the physics
-        ctx = jax.vmap(jax.vmap(self._context))(s["rand"])
+        ctx = jax.vmap(jax.vmap(self._context))(s)
         feats = model_features(s["qpos"], s["qvel"], stored["action"], ctx)
         upd = lambda st, x: N.running_statistics.update(st, x, weights=real, pmap_axis_name=None)
         stats = dict(features=upd(stats["features"], feats),
@@ -466,7 +473,7 @@ class WMTrainer:
         slot = chronological_slot(buf, start[None] + jnp.arange(W + 1)[:, None])  # (W+1, n)
         get = lambda x: x[slot, env[None]]
         st = buf.items["state"]
-        ctx = jax.vmap(self._context)(jax.tree.map(lambda x: x[slot[0], env], st["rand"]))
+        ctx = jax.vmap(self._context)(jax.tree.map(lambda x: x[slot[0], env], st))
         return ModelWindow(qpos=get(st["qpos"]), qvel=get(st["qvel"]), action=get(buf.items["action"])[:-1],
                            done=get(buf.items["done"])[:-1], context=ctx,
                            command=(st["regime"][slot[0], env] != RECOVERY).astype(jnp.float32))
@@ -556,7 +563,7 @@ class WMTrainer:
         action = jnp.clip(mean + self.imagine_noise_of(cfg) * jax.random.normal(k_a, mean.shape),
                           -cfg.env.action_clip, cfg.env.action_clip)
         qpos, qvel = self.predict(model, ts.model_stats, state.data.qpos, state.data.qvel, action,
-                                  self._context(state.rand))
+                                  self._context(compact_state(state)))
         data = self.kinematic_data(state.rand, qpos, qvel)
         nxt, info, reward, ph = env.successor(state, data, action, state.push_countdown, k_obs, contact_terms=False)
         reg, ref = ph["reg"], ph["ref"]

@@ -130,6 +130,8 @@ def progress_line(iteration: int, total: int, m: dict[str, float]) -> str:
              f"trk_len {g('episode/length_tracking'):5.1f}",
              f"rec ok/timeout {g('term/recovery_success'):.0f}/{g('term/recovery_timeout'):.0f} "
              f"(down {g('term/recovery_success_down'):.0f}/{g('term/recovery_timeout_down'):.0f})"]
+    if m.get("assist/level", 0.0) > 0.0:  # the assist curriculum (env.regime.assist_weight)
+        parts[-1] += f" assist {g('assist/level'):.2f}"
     if "gate/motion_weight_tracking" in m:
         parts.append("gate w_motion trk {:.2f} rec {:.2f} trn {:.2f}".format(
             *(g(f"gate/motion_weight_{n}") for n in REGIME_NAMES)))
