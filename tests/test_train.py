@@ -758,6 +758,26 @@ def test_published_policy_folder(tiny, tmp_path):
 
 
 # ---------------------------------------------------------------------------------- chunks
+def test_artifact_keeps_the_assist_levels_only_with_the_curriculum_on(tiny, tmp_path):
+    """The envs' assist-curriculum levels (`G1Env._assist_level`) outlive an artifact resume, which
+    re-resets the env states (level 1): the artifact keeps them when ``env.regime.assist_weight``
+    > 0, and holds no env-state leaf otherwise."""
+    cfg, tr = tiny
+    ts = tr.init(warmup=False)
+    levels = jnp.linspace(0.1, 0.9, ts.env_state.assist.shape[0])
+    ts = ts.replace(env_state=ts.env_state.replace(assist=levels))
+    on = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, regime=dataclasses.replace(
+        cfg.env.regime, assist_weight=0.5)))
+    for c, name, want in ((on, "on", levels), (cfg, "off", None)):
+        art = A.save_artifact(tmp_path / name, ts, c)
+        paths = [r["path"] for r in json.loads((art / "manifest.json").read_text())["leaves"]]
+        assert (A.ASSIST_LEAF in paths) == (want is not None)
+        assert not [q for q in paths if q.startswith(".env_state") and q != A.ASSIST_LEAF]
+        got = np.asarray(A.restore_artifact(art, tr).env_state.assist)
+        fresh = np.asarray(tr.init(warmup=False).env_state.assist)
+        np.testing.assert_allclose(got, np.asarray(want) if want is not None else fresh, rtol=1e-6)
+
+
 def test_artifact_clock_writes_between_checkpoints(tiny, tmp_path, capsys):
     """--artifact-minutes: the compact artifact follows the clock, not only the checkpoints."""
     cfg, tr = tiny

@@ -99,7 +99,7 @@ def test_analytic_reward_equals_the_env_reward_per_term(wm_tiny):
         return info["reward_terms"]
 
     def kernel_reward(a, c, key):  # through a non-trivial world model; no direct action term
-        qpos, qvel = tr.predict(model, ts.model_stats, c["qpos"], c["qvel"], a, tr._context(c["rand"]))
+        qpos, qvel = tr.predict(model, ts.model_stats, c["qpos"], c["qvel"], a, tr._context(c))
         t = analytic(c, qpos, qvel, a, key)
         return t["tracking"] + t["recovery"] + t["transition"]
 
@@ -142,13 +142,13 @@ def test_world_model_fits_a_known_linear_system(wm_tiny):
         qpos.append(qp)
         qvel.append(qv)
     qpos, qvel = jnp.stack(qpos), jnp.stack(qvel)
-    ctx = jnp.zeros((n, tr.context_dim))
+    ctx = jnp.zeros((Wn, n, tr.context_dim))
     win = W.ModelWindow(qpos=qpos, qvel=qvel, action=actions, done=jnp.zeros((Wn, n)), context=ctx)
     st = N.running_statistics
     upd = lambda s, x: st.update(s, x.reshape(-1, x.shape[-1]), pmap_axis_name=None)
     stats = dict(
         features=upd(W._stats(tr.feature_dim), W.model_features(qpos[:-1], qvel[:-1], actions,
-                                                                jnp.broadcast_to(ctx, (Wn, n, tr.context_dim)))),
+                                                                ctx)),
         increment=upd(W._stats(nv), W.velocity_increment(qpos[:-1], qvel[:-1], qvel[1:])),
         change=upd(W._stats(tr.change_dim), W.state_change(qpos[:-1], qvel[:-1], qpos[1:], qvel[1:])))
     params = tr.model_net.init(jax.random.PRNGKey(0), jnp.zeros((1, tr.feature_dim)))["params"]
@@ -439,7 +439,7 @@ def test_model_windows_balanced_by_regime(wm_tiny):
     def first_regimes(share, seed=0):
         t = copy.copy(tr)
         t.cfg = Cfg.apply_overrides(cfg, [f"wm.model_batch={n}", f"wm.command_model_share={share}"])
-        t._context = lambda rand: jnp.zeros((6,))
+        t._context = lambda s: jnp.zeros((6,))
         win = jax.jit(t._sample_windows)(buf, jax.random.PRNGKey(seed))
         ids = np.asarray(win.qpos[..., 0]).astype(int)  # (W+1, n)
         assert ids.shape == (win_len + 1, n)

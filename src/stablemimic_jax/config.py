@@ -623,8 +623,8 @@ def validate_config(cfg: TrainConfig) -> None:
     if not cfg.getup_motions:
         errs.append("no get-up motions given")
     rg = cfg.env.regime
-    if not 0.0 <= rg.assist_weight <= 2.0:
-        errs.append(f"env.regime.assist_weight must be in [0, 2] (a share of the robot's weight), got {rg.assist_weight}")
+    if not 0.0 <= rg.assist_weight <= 1.0:
+        errs.append(f"env.regime.assist_weight must be in [0, 1] (a share of the robot's weight), got {rg.assist_weight}")
     if not 0.0 < rg.assist_step <= 1.0:
         errs.append(f"env.regime.assist_step must be in (0, 1], got {rg.assist_step}")
     rf = cfg.env.reset.recovery_fraction

@@ -184,7 +184,7 @@ class ModelWindow(NamedTuple):
     qvel: jax.Array
     action: jax.Array   # (W, n, J)
     done: jax.Array     # (W, n)
-    context: jax.Array  # (n, C) randomization context of the window's start
+    context: jax.Array  # (W, n, C) each step's context (the randomization, fixed in an episode; the assist force share)
     command: jax.Array | None = None  # (n,) 1 where the window starts in a command regime (the logs' split)
 
 
@@ -473,7 +473,7 @@ class WMTrainer:
         slot = chronological_slot(buf, start[None] + jnp.arange(W + 1)[:, None])  # (W+1, n)
         get = lambda x: x[slot, env[None]]
         st = buf.items["state"]
-        ctx = jax.vmap(self._context)(jax.tree.map(lambda x: x[slot[0], env], st))
+        ctx = jax.vmap(jax.vmap(self._context))(jax.tree.map(lambda x: x[slot[:-1], env[None]], st))
         return ModelWindow(qpos=get(st["qpos"]), qvel=get(st["qvel"]), action=get(buf.items["action"])[:-1],
                            done=get(buf.items["done"])[:-1], context=ctx,
                            command=(st["regime"][slot[0], env] != RECOVERY).astype(jnp.float32))
@@ -487,14 +487,14 @@ class WMTrainer:
 
         def step(carry, xs):
             qpos, qvel, alive = carry
-            action, done, q_real, v_real = xs
-            qpos, qvel = self.predict(model_params, stats, qpos, qvel, action, win.context)
+            action, done, q_real, v_real, context = xs
+            qpos, qvel = self.predict(model_params, stats, qpos, qvel, action, context)
             alive = alive * (1.0 - done)
             err = jnp.mean(jnp.square(state_error(q_real, v_real, qpos, qvel) / scale), axis=-1)
             return (qpos, qvel, alive), (err, alive)
 
         init = (win.qpos[0], win.qvel[0], jnp.ones(win.qpos.shape[1]))
-        _, (err, alive) = jax.lax.scan(step, init, (win.action, win.done, win.qpos[1:], win.qvel[1:]))
+        _, (err, alive) = jax.lax.scan(step, init, (win.action, win.done, win.qpos[1:], win.qvel[1:], win.context))
         per_step = jax.vmap(masked_mean)(err, alive)
         loss = jnp.sum(per_step * jnp.mean(alive, -1)) / jnp.maximum(jnp.sum(jnp.mean(alive, -1)), 1e-6)
         return loss, (per_step, err, alive)

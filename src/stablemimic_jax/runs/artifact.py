@@ -22,7 +22,8 @@ On load the env states are re-reset: ``trainer.init(seed=s).env_state``, the sam
 a fresh run starts with, with ``s`` drawn from ``fold_in(rng, ARTIFACT_RESET_SALT)`` of the
 stored rng (the stored rng itself is kept, so the rollout keys after a resume are those of a
 resume from the full checkpoint). Everything else is restored exactly; the next update differs
-from the full checkpoint's only through those fresh episodes.
+from the full checkpoint's only through those fresh episodes. (With the assist curriculum on, the
+envs' assist levels are kept and put back: ``ASSIST_LEAF``.)
 
 Like a checkpoint (:mod:`stablemimic_jax.runs.checkpoint`; the errors, atomic writes and finiteness
 check of `runs.files` are shared), it is never written with a non-finite params / optimizer / normalizer / sampler
@@ -67,6 +68,10 @@ _ENTRY_SLACK = 1024               # .npy header + zip entry headers of one array
 # Fields of the TrainingState left out of the artifact (re-created on load): the env states and
 # the world-model learner's replay buffer (a resume re-collects it; ~GBs at 4096 envs).
 ARTIFACT_SKIP = ("env_state", "buffer")
+# The one env-state leaf an artifact keeps, and only with the assist curriculum on
+# (``env.regime.assist_weight`` > 0): each env's level (`G1Env._assist_level`), which a re-reset
+# would put back to 1. Restored into the re-reset env states when the env count matches.
+ASSIST_LEAF = ".env_state.assist"
 
 
 # ====================================================================== file helpers
@@ -134,6 +139,8 @@ def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = 
     state = _state_without_env(ts)
     flat = jax.tree_util.tree_flatten_with_path(state)[0]
     host = [(jax.tree_util.keystr(kp), np.asarray(jax.device_get(x))) for kp, x in flat]
+    if cfg.env.regime.assist_weight > 0.0 and getattr(ts, "env_state", None) is not None:
+        host.append((ASSIST_LEAF, np.asarray(jax.device_get(ts.env_state.assist))))
 
     # pack leaves into parts (leaf order), splitting a leaf larger than what is left of a part
     budget = part_limit - _PART_SLACK
@@ -276,6 +283,7 @@ def restore_artifact(path: str | os.PathLike, trainer):
     (``trainer.init(seed=artifact_reset_seed(rng)).env_state``; compiles the init if needed)."""
     art, _ = read_manifest(path)
     _, arrays = read_artifact(art)
+    assist = arrays.pop(ASSIST_LEAF, None)
     target = _state_without_env(trainer.abstract_state())
     flat, treedef = jax.tree_util.tree_flatten_with_path(target)
     want = [jax.tree_util.keystr(kp) for kp, _ in flat]
@@ -293,6 +301,8 @@ def restore_artifact(path: str | os.PathLike, trainer):
     fresh = trainer.init(seed=artifact_reset_seed(stored.rng), warmup=False)  # statistics are restored
     ts = fresh.replace(**{f.name: getattr(stored, f.name) for f in dataclasses.fields(stored)
                           if f.name not in ARTIFACT_SKIP})
+    if assist is not None and tuple(assist.shape) == tuple(ts.env_state.assist.shape):
+        ts = ts.replace(env_state=ts.env_state.replace(assist=jnp.asarray(assist, ts.env_state.assist.dtype)))
     return strong_types(ts)
 
 
