@@ -293,10 +293,11 @@ def test_assist_curriculum_lifts_the_torso_and_its_level_outlives_the_episode(en
     on.cfg = dataclasses.replace(EnvConfig(), regime=rg)
     s0 = env_batch.state0
     assert np.all(np.asarray(s0.assist) == 0.0)  # off: level 0, no force
-    steps = jnp.array([0, 0, env.horizon - 1, env.horizon - 1], jnp.int32)  # envs 2, 3 end on this step
+    # (every leaf keeps the dtype and weak type of state0's: the session's compiled step is reused)
     s = s0.replace(data=s0.data.replace(qpos=s0.data.qpos.at[:, 2].add(1.0), qvel=jnp.zeros_like(s0.data.qvel)),
-                   regime=jnp.full(BATCH, RECOVERY, jnp.int32), recovered_like=jnp.zeros(BATCH, bool),
-                   steps=steps, err_steps=jnp.zeros(BATCH, jnp.int32), assist=jnp.full(BATCH, 0.5))
+                   regime=jnp.full_like(s0.regime, RECOVERY), recovered_like=jnp.zeros_like(s0.recovered_like),
+                   steps=jnp.zeros_like(s0.steps).at[2:].set(env.horizon - 1),  # envs 2, 3 end on this step
+                   err_steps=jnp.zeros_like(s0.err_steps), assist=jnp.full_like(s0.assist, 0.5))
     zero = jnp.zeros((BATCH, 29))
     out_on = jax.jit(jax.vmap(on.step, in_axes=(0, 0, None)))(s, zero, env_batch.sampler)
     out_off = env_batch.step(s, zero, env_batch.sampler)
@@ -307,6 +308,7 @@ def test_assist_curriculum_lifts_the_torso_and_its_level_outlives_the_episode(en
     np.testing.assert_allclose(dz, 0.25 * 9.81 * h * h * n * (n + 1) / 2, rtol=0.05)
     assert np.all(np.asarray(out_on.done)[2:] == 1) and np.all(np.asarray(out_on.done)[:2] == 0)
     np.testing.assert_allclose(np.asarray(out_on.assist), 0.5, rtol=1e-6)  # not the fresh reset's 1.0
+    assert env_batch.step._cache_size() == 1
     # the level rule itself: success down, time-out up, clipped to [0, 1], recovered-like untouched
     st = SimpleNamespace(assist=jnp.array([0.5, 0.02, 0.99, 0.5]), recovered_like=jnp.array([False, False, False, True]))
     lvl = on._assist_level(st, jnp.array([True, True, False, True]), jnp.array([False, False, True, False]))

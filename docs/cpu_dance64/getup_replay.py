@@ -11,7 +11,8 @@ already standing) are counted apart. Extra config overrides (space-separated, as
 e.g. ``GETUP_SET="env.randomization.kp_scale=4,4"``. ``POLICY=RUN`` adds a third arm: a trained
 run's actor (its checkpoint, ``evaluation.policy.load_policy``), its mean action on the env's
 (noisy) actor observation; the env is then the run's own (its ``config.json``: motions, env
-settings), every reset a get-up; ``ONLY_POLICY=1`` runs that arm alone.
+settings), every reset a get-up, without the assist curriculum's force (``env.regime.assist_weight=0``
+unless GETUP_SET says otherwise); ``ONLY_POLICY=1`` runs that arm alone.
 """
 import os
 import sys
@@ -23,7 +24,8 @@ from stablemimic_jax.paths import lafan_dir
 
 n_envs, steps = int(sys.argv[1]), int(sys.argv[2])
 getups = tuple(sys.argv[3:]) or tuple(str(p) for p in sorted(lafan_dir().glob("fallAndGetUp*.csv")))
-overrides = ["env.reset.recovery_fraction=1.0", *os.environ.get("GETUP_SET", "").split()]
+# no assist force (a run's assist curriculum is training-only; GETUP_SET may turn it back on)
+overrides = ["env.reset.recovery_fraction=1.0", "env.regime.assist_weight=0", *os.environ.get("GETUP_SET", "").split()]
 if os.environ.get("POLICY"):  # the run's own config: its motions and env, every reset a get-up
     import json
     from pathlib import Path
