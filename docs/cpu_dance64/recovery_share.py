@@ -4,6 +4,10 @@ metrics CSVs, per window of iterations, or in each run's first and last quarter 
 
     python docs/cpu_dance64/recovery_share.py WINDOW WINDOWS CSV...
     python docs/cpu_dance64/recovery_share.py --quarters CSV...
+
+``--down`` first (``recovery_share.py --down WINDOW WINDOWS CSV...``): the same share among the
+episodes that started down (``term/recovery_*_down``, logged since 2026-12-18), and the mean
+assist-curriculum level (``assist/level``) of each window where the CSV has it.
 """
 import sys
 from pathlib import Path
@@ -19,6 +23,10 @@ def share(rows, window, windows):
 
 
 args = sys.argv[1:]
+down = args[0] == "--down"
+if down:
+    args = args[1:]
+    S, T = S + "_down", T + "_down"
 quarters = args[0] == "--quarters"
 for path in map(Path, args[1:] if quarters else args[2:]):
     rows = read_rows(path)
@@ -30,4 +38,7 @@ for path in map(Path, args[1:] if quarters else args[2:]):
         first, _, _, last = share(rows, q, 4)
         print(f"{path.name}: {n} it., first quarter {first:.2f}, last quarter {last:.2f}")
     else:
-        print(f"{path.name}: {n} it., " + ", ".join(f"{v:.2f}" for v in share(rows, int(args[0]), int(args[1]))))
+        line = f"{path.name}: {n} it., " + ", ".join(f"{v:.2f}" for v in share(rows, int(args[0]), int(args[1])))
+        if down and "assist/level" in rows[0]:
+            line += "; assist level " + ", ".join(f"{v:.2f}" for v in window_means(rows, "assist/level", int(args[0]), int(args[1])))
+        print(line)
