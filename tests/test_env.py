@@ -16,7 +16,7 @@ from stablemimic_jax.envs.kernels import (KERNEL_TERMS, POSE_TERMS, SIMILARITY_F
                                          pose_similarity, tracking_kernel)
 from stablemimic_jax.learning.networks import gate_obs_from_actor_obs
 from stablemimic_jax.envs.rewards import task_reward
-from stablemimic_jax.envs.sampler import BinTable, bin_probabilities, sample_frame, update_failures
+from stablemimic_jax.envs.sampler import BinTable, bin_probabilities, last_frames, sample_frame, update_failures
 
 from conftest import BATCH
 
@@ -196,6 +196,26 @@ def test_sampler_probabilities_sum_to_one_and_move_toward_failures():
     assert np.all((np.asarray(frames) >= s) & (np.asarray(frames) < s + n))
 
 
+def test_start_window_draws_only_the_last_frames_of_each_clip():
+    offsets, lengths = np.array([0, 120]), np.array([120, 80])
+    table = BinTable.build(offsets, lengths, 50)  # 50+50+20 | 50+30
+    win = last_frames(table, offsets, lengths, 60)  # clip 0: frames 60-119, clip 1: 140-199
+    np.testing.assert_array_equal(win.length, [0, 40, 20, 30, 30])
+    np.testing.assert_array_equal(win.frame_bin, table.frame_bin)  # failures still go to the full bins
+    fail = jnp.zeros(table.num_bins).at[0].set(1.0)  # a failing bin outside the window stays undrawn
+    p = bin_probabilities(fail, win, 0.5)
+    assert float(jnp.sum(p)) == pytest.approx(1.0, abs=1e-6) and float(p[0]) == 0.0
+    frames, _ = jax.vmap(lambda k: sample_frame(k, p, win))(jax.random.split(jax.random.PRNGKey(1), 4000))
+    f = np.asarray(frames)
+    assert np.all(((f >= 60) & (f < 120)) | ((f >= 140) & (f < 200)))
+    hist = np.bincount(np.where(f < 120, f - 60, f - 80), minlength=120)  # every window frame is drawn
+    assert np.all(hist > 0)
+    assert float(jnp.mean(last_frames(table, offsets, lengths, 10_000).length == table.length)) == 1.0
+    from stablemimic_jax.config import make_config
+    with pytest.raises(ValueError, match="env.reset.getup_start_last_s must be >= 0"):
+        make_config("moe", overrides=["env.reset.getup_start_last_s=-1"])
+
+
 # ------------------------------------------------------------------ the compiled env
 def test_randomized_model_carries_the_sampled_physics(env_batch):
     env = env_batch.env
@@ -274,6 +294,28 @@ def test_reset_perturbations_inside_ranges(env_batch, libraries):
         assert np.all(np.abs(dv) <= np.array([rr.lin_vel_xy, rr.lin_vel_xy, rr.lin_vel_z]) + 1e-5)
         # a reset never starts inside the floor
         assert float(jnp.min(env._geom_lowest_z(s.data))) >= rr.floor_margin - 1e-4
+
+
+def test_start_window_puts_every_get_up_reset_in_its_segments_last_seconds(env_batch):
+    """``env.reset.getup_start_last_s``: every recovery reset starts within the last that many
+    seconds of its fall-to-stand segment (the reference ends there), tracking resets unchanged."""
+    import copy
+    import dataclasses
+    from stablemimic_jax.config import EnvConfig
+
+    env = env_batch.env
+    rr = dataclasses.replace(EnvConfig().reset, getup_start_last_s=0.5, recovery_fraction=1.0)
+    on = copy.copy(env)
+    on.cfg = dataclasses.replace(EnvConfig(), reset=rr)
+    on.get_start_bins = last_frames(env.get_bins, env.get.offsets, env.get.lengths, 25)
+    s = jax.jit(jax.vmap(on.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(3), 64), env_batch.sampler)
+    left = np.asarray(env.get.lengths)[np.asarray(s.get_clip)] - np.asarray(s.get_frame)
+    assert np.all(np.asarray(s.regime) == RECOVERY)
+    assert np.all((left >= 1) & (left <= 25)), left
+    assert len(set(np.asarray(s.get_clip).tolist())) > 1  # still every segment
+    s0 = env_batch.state0  # the whole segments without the window
+    rec = np.asarray(s0.regime) == RECOVERY
+    assert np.max((np.asarray(env.get.lengths)[np.asarray(s0.get_clip)] - np.asarray(s0.get_frame))[rec]) > 25
 
 
 def test_assist_curriculum_lifts_the_torso_and_its_level_outlives_the_episode(env_batch):

@@ -128,6 +128,11 @@ class ResetConfig:
     bin_seconds: float = 1.0
     adaptive_mix: float = 0.5
     failure_ema: float = 0.1
+    # Start window of the get-up resets (not in the paper; 0 = off, the paper): > 0 draws a recovery
+    # reset's frame only from the last getup_start_last_s seconds of its fall-to-stand segment (the
+    # adaptive sampler's bins cut to that window; failures are still credited to the full bins), so
+    # the hidden reference has at most that long left to standing: a reverse curriculum's first rung.
+    getup_start_last_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -623,6 +628,9 @@ def validate_config(cfg: TrainConfig) -> None:
     if not cfg.getup_motions:
         errs.append("no get-up motions given")
     rg = cfg.env.regime
+    if not cfg.env.reset.getup_start_last_s >= 0.0:
+        errs.append(f"env.reset.getup_start_last_s must be >= 0 (seconds; 0 = the whole segment), "
+                    f"got {cfg.env.reset.getup_start_last_s}")
     if not 0.0 <= rg.assist_weight <= 1.0:
         errs.append(f"env.regime.assist_weight must be in [0, 1] (a share of the robot's weight), got {rg.assist_weight}")
     if not 0.0 < rg.assist_step <= 1.0:

@@ -56,7 +56,7 @@ from stablemimic_jax.envs.regimes import RECOVERY, REGIME_NAMES, TRACKING, TRANS
 from stablemimic_jax.sim.physics import mjx  # imported quietly (no "Failed to import warp" without physics_impl=warp)
 from stablemimic_jax.envs.randomization import Randomization, perturbed_qpos_qvel, randomized_model, sample_randomization
 from stablemimic_jax.robots.spec import RobotSpec
-from stablemimic_jax.envs.sampler import BinTable, SamplerState, bin_probabilities, sample_frame
+from stablemimic_jax.envs.sampler import BinTable, SamplerState, bin_probabilities, last_frames, sample_frame
 from stablemimic_jax.envs.terminations import TERMINATION_CAUSES  # noqa: F401  (re-exported)
 
 # Why an episode ended (counted per rollout by the trainer): `terminations.TERMINATION_CAUSES`.
@@ -169,6 +169,9 @@ class G1Env:
         fpb = max(1, int(round(rr.bin_seconds * command.fps)))
         self.cmd_bins = BinTable.build(command.offsets, command.lengths, fpb)
         self.get_bins = BinTable.build(getup.offsets, getup.lengths, fpb)
+        # the recovery resets' draw table: the whole segments, or their last getup_start_last_s
+        self.get_start_bins = self.get_bins if rr.getup_start_last_s <= 0.0 else last_frames(
+            self.get_bins, getup.offsets, getup.lengths, max(1, int(round(rr.getup_start_last_s * command.fps))))
         self.cmd_clip_of_frame = jnp.asarray(np.repeat(np.arange(len(command.lengths)), np.asarray(command.lengths)))
         self.get_clip_of_frame = jnp.asarray(np.repeat(np.arange(len(getup.lengths)), np.asarray(getup.lengths)))
         self.default_pos = jnp.asarray(robot.default_joint_pos)
@@ -257,7 +260,7 @@ class G1Env:
         cmd_adaptive, _ = sample_frame(ks[1], bin_probabilities(cmd_fail, self.cmd_bins, mix), self.cmd_bins)
         cmd_uniform, _ = sample_frame(ks[8], bin_probabilities(cmd_fail, self.cmd_bins, 0.0), self.cmd_bins)
         cmd_g = jnp.where(is_recovery, cmd_uniform, cmd_adaptive)
-        get_g, _ = sample_frame(ks[2], bin_probabilities(get_fail, self.get_bins, mix), self.get_bins)
+        get_g, _ = sample_frame(ks[2], bin_probabilities(get_fail, self.get_start_bins, mix), self.get_start_bins)
         cmd_clip = self.cmd_clip_of_frame[cmd_g]
         get_clip = self.get_clip_of_frame[get_g]
         cmd_frame = cmd_g - self.cmd.offsets[cmd_clip]

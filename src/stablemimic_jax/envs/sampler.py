@@ -60,6 +60,16 @@ class SamplerState:
         return SamplerState(jnp.zeros(cmd_bins.num_bins), jnp.zeros(get_bins.num_bins))
 
 
+def last_frames(table: BinTable, offsets, lengths, frames: int) -> BinTable:
+    """The bins cut to the last ``frames`` frames of each clip (earlier bins get length 0, so they
+    are never drawn): the draw table of a start window. ``frame_bin`` is unchanged, so failures
+    are still credited to the full bins."""
+    ends = jnp.asarray(offsets)[table.clip] + jnp.asarray(lengths)[table.clip]
+    lo = jnp.maximum(table.start, ends - frames)
+    return table.replace(start=lo.astype(jnp.int32),
+                         length=jnp.maximum(table.start + table.length - lo, 0).astype(jnp.int32))
+
+
 def bin_probabilities(failure: jax.Array, table: BinTable, mix: float) -> jax.Array:
     """p = (1 - mix) * frames/total + mix * failure-weighted; sums to 1."""
     uniform = table.length / jnp.sum(table.length)
