@@ -54,6 +54,41 @@ def _metrics_rows(path: Path, last_iteration: int) -> tuple[list[str], list[list
     return header, [keep[k] for k in sorted(keep)]
 
 
+_NOT_SET = ("run_id", "motions", "getup_motions", "iterations", "preset", "size", "learner", "devices")
+
+
+def _set_value(v) -> str:
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, (list, tuple)):
+        return ",".join(_set_value(x) for x in v)
+    return repr(v) if isinstance(v, float) else str(v)
+
+
+def made_by(cfg: dict) -> str:
+    """The ``experiments.train`` command line of a run's config: its preset, ``--learner wm``, and
+    ``--set`` with every field that differs from the preset's (motions as placeholders)."""
+    from stablemimic_jax.config import config_to_dict, make_config
+
+    preset = cfg.get("preset", "moe")
+    base = config_to_dict(make_config(preset, cfg.get("size", "full")))
+
+    def diff(a, b, prefix=""):
+        for k, v in a.items():
+            if prefix == "" and k in _NOT_SET:
+                continue
+            if isinstance(v, dict) and isinstance(b.get(k), dict):
+                yield from diff(v, b[k], f"{prefix}{k}.")
+            elif k in b and _set_value(v) != _set_value(b[k]):
+                yield f"{prefix}{k}={_set_value(v)}"
+
+    sets = list(diff(cfg, base))
+    learner = " --learner wm" if cfg.get("learner", "ppo") == "wm" else ""
+    return (f"python -m experiments.train {preset}{learner} --motions <{len(cfg.get('motions', []))} command CSVs> "
+            f"--getup-motions <{len(cfg.get('getup_motions', []))} get-up CSVs> --max-minutes M"
+            + (" \\\n    --set " + " ".join(sets) if sets else ""))
+
+
 def _sum_col(header, rows, name) -> float:
     if name not in header:
         return 0.0
@@ -188,9 +223,9 @@ curve so far){', `train_log.txt`' if log else ''}.
 
 ```bash
 # made by (the 14 LAFAN1 clips from ../shared/data/lafan1_g1; chunks of --max-minutes on fresh GPUs)
-python -m experiments.train moe --motions <8 dance CSVs> --getup-motions <6 get-up CSVs> --max-minutes M
-python -m experiments.train --resume policies/{out.name} --out runs/moe_lafan --max-minutes M   # continue
-python -m experiments.publish_policy runs/moe_lafan --out policies/{out.name} --device "<GPU>"
+{made_by(cfg)}
+python -m experiments.train --resume policies/{out.name} --out runs/{out.name} --max-minutes M   # continue
+python -m experiments.publish_policy runs/{out.name} --out policies/{out.name} --device "<GPU>"
 
 # evaluate (plain MuJoCo, the matched protocols; tables into policies/{out.name}/eval/)
 python -m experiments.evaluate --policy policies/{out.name} --protocol all --motions dance

@@ -757,6 +757,24 @@ def test_published_policy_folder(tiny, tmp_path):
     assert publish_policy.main([str(tmp_path / "nothing"), "--out", str(pol)]) == 2
 
 
+def test_published_readme_names_the_command_that_made_the_run():
+    """`publish_policy.made_by`: preset, learner and every field off the preset's defaults as
+    ``--set``; those overrides rebuild the run's config exactly."""
+    from experiments.publish_policy import made_by
+    sets = ["ppo.reference_skip=true", "wm.policy_lr=0.0012", "env.reset.getup_start_last_s=1.5",
+            "wm.model_error_floors=0.003,0.005,0.003,0.02,0.05,0.05", "checkpoint_every=0"]
+    d = Cfg.config_to_dict(Cfg.make_config("tracking_only", overrides=sets))
+    d["learner"] = "wm"
+    line = made_by(d)
+    assert line.startswith("python -m experiments.train tracking_only --learner wm ")
+    got = line.split("--set ", 1)[1].split()
+    assert sorted(got) == sorted(sets)
+    rebuilt = Cfg.config_to_dict(Cfg.make_config("tracking_only", overrides=got))
+    drop = lambda x: {k: v for k, v in x.items() if k not in ("run_id", "learner")}
+    assert drop(rebuilt) == drop(d)
+    assert "--set" not in made_by(Cfg.config_to_dict(Cfg.make_config("moe")))
+
+
 # ---------------------------------------------------------------------------------- chunks
 def test_artifact_keeps_the_assist_levels_only_with_the_curriculum_on(tiny, tmp_path):
     """The envs' assist-curriculum levels (`G1Env._assist_level`) outlive an artifact resume, which
