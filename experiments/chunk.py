@@ -48,7 +48,9 @@ RUN_NAME = "moe_lafan"
 POLICY_DIR = REPO / "policies" / RUN_NAME
 SHARED_RUNS = REPO.parent / "shared" / "runs"
 FROZEN_ITEMS = ("pyproject.toml", "src", "experiments", "robots", "motions")
-NEEDED_MODULES = ("jax", "mujoco", "mujoco.mjx", "brax", "flax", "optax", "orbax.checkpoint", "tensorboardX")
+# (trimesh: mujoco.mjx builds the G1's mesh collision data with it; a machine without it fails at the env build)
+NEEDED_MODULES = ("jax", "mujoco", "mujoco.mjx", "brax", "flax", "optax", "orbax.checkpoint", "tensorboardX",
+                  "trimesh")
 MAX_FILES, MAX_FILE_BYTES = 8, 16 * 2**20
 
 
