@@ -22,6 +22,7 @@ from stablemimic_jax.envs.env import RECOVERY, TERMINATION_CAUSES, TRACKING
 from stablemimic_jax.learning.losses import PPOBatch, ppo_loss
 from stablemimic_jax.envs.sampler import BinTable, SamplerState, update_from_rollout
 from stablemimic_jax.config import PPOConfig, TrainConfig, make_config
+from stablemimic_jax import config as Cfg
 from stablemimic_jax.learning.ppo import clip_each_network
 
 
@@ -286,6 +287,43 @@ def test_nonfinite_update_is_skipped(small_trainer):
     assert float(metrics["guard/nonfinite_update"]) == 1.0
     jax.tree.map(np.testing.assert_array_equal, before, jax.tree.map(np.asarray, ts.params))
     assert int(ts.iteration) == 1
+
+
+def _moved(a, b, mask, want):
+    """The leaves of ``mask`` == ``want`` that differ between the trees a and b (path strings)."""
+    flat = jax.tree_util.tree_flatten_with_path(a)[0]
+    return [jax.tree_util.keystr(p) for (p, x), y, m in zip(flat, jax.tree.leaves(b), jax.tree.leaves(mask))
+            if m == want and not np.array_equal(np.asarray(x), np.asarray(y))]
+
+
+def test_freeze_motion_holds_the_motion_expert_and_its_input_scale(small_trainer):
+    """``ppo.freeze=motion`` (a second stage): a PPO update leaves the motion expert bitwise as it
+    was and the actor's observation statistics too, while the gate, the recovery expert, the std
+    and the critic learn; the plain update moves the motion expert."""
+    import copy
+    from stablemimic_jax.learning.common import frozen_mask
+    tr, ts0 = small_trainer
+    ts, traj = tr.rollout(jax.tree.map(jnp.copy, ts0))
+    mask = frozen_mask(ts.params, "motion")
+    names = {jax.tree_util.keystr(p) for p, m in jax.tree_util.tree_flatten_with_path(mask)[0] if m}
+    assert names and all("motion_expert" in n or "reference_skip" in n for n in names)
+    fz = copy.copy(tr)
+    fz.cfg = Cfg.apply_overrides(tr.cfg, ["ppo.freeze=motion"])
+    held, m = jax.jit(fz._update_fn)(ts, traj)
+    assert float(m["guard/nonfinite_update"]) == 0.0
+    assert _moved(held.params, ts.params, mask, True) == []
+    moved = _moved(held.params, ts.params, mask, False)
+    for part in ("gate", "recovery_expert", "log_std", "critic"):
+        assert any(part in n for n in moved), part
+    jax.tree.map(np.testing.assert_array_equal, held.normalizer["actor"], ts.normalizer["actor"])
+    assert int(held.normalizer["critic"].count) > int(ts.normalizer["critic"].count)
+    before = jax.tree.map(np.asarray, ts.params)
+    plain, _ = tr.update(ts, traj)  # (donates ts)
+    assert _moved(plain.params, before, mask, True)
+    with pytest.raises(ValueError, match="ppo.freeze=motion holds the MoE"):
+        Cfg.validate_config(Cfg.apply_overrides(tr.cfg, ["actor=mlp", "ppo.freeze=motion"]))
+    with pytest.raises(ValueError, match="ppo.freeze must be one of"):
+        Cfg.validate_config(Cfg.apply_overrides(tr.cfg, ["ppo.freeze=gate"]))
 
 
 def test_compile_ahead_compiles_the_loop_side_by_side_and_runs_as_compiled_on_call():

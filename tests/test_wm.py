@@ -303,6 +303,36 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
     assert (tmp_path / "p.onnx").stat().st_size > 1_000_000
 
 
+def test_freeze_motion_holds_the_deployed_motion_expert(wm_tiny):
+    """``ppo.freeze=motion`` under the world-model learner: after an update the motion expert of
+    both the online actor and the EMA (the deployed one) is the EMA's from before, bitwise, and
+    the actor's observation statistics are unchanged; the gate and recovery expert learn."""
+    import copy
+    from stablemimic_jax.learning.common import frozen_mask
+
+    cfg, tr = wm_tiny
+    ts = tr.init(warmup=True)
+    for _ in range(2):
+        ts, traj = tr.rollout(ts)
+    assert int(ts.buffer.count) >= cfg.wm.min_fill
+    ts = ts.replace(actor=jax.tree.map(lambda x: x + 0.01, ts.actor))  # online != EMA, as in a resumed run
+    fz = copy.copy(tr)
+    fz.cfg = Cfg.apply_overrides(cfg, ["ppo.freeze=motion"])
+    new, m = jax.jit(fz._update_fn)(ts, traj)
+    assert float(m["wm/ready"]) == 1.0 and float(m["guard/nonfinite_update"]) == 0.0
+    mask = frozen_mask(ts.actor, "motion")
+    flat = lambda t: [(jax.tree_util.keystr(p), np.asarray(x)) for p, x in jax.tree_util.tree_flatten_with_path(t)[0]]
+    old_ema = flat(ts.params["actor"])
+    for tree in (new.actor, new.params["actor"]):
+        for (name, x), (_, e), frozen in zip(flat(tree), old_ema, jax.tree.leaves(mask)):
+            if frozen:
+                assert np.array_equal(x, e), name
+    moved = [n for (n, x), (_, e), f in zip(flat(new.params["actor"]), old_ema, jax.tree.leaves(mask))
+             if not f and not np.array_equal(x, e)]
+    assert any("gate" in n for n in moved) and any("recovery_expert" in n for n in moved)
+    jax.tree.map(np.testing.assert_array_equal, new.normalizer["actor"], ts.normalizer["actor"])
+
+
 def test_compare_learners_plots_two_runs_and_prints_the_table(tmp_path, capsys):
     """`experiments/compare_learners.py` on two metrics.csv files: the figure, one table row per
     run, the recovery success share over the window; a missing run folder is one error line."""

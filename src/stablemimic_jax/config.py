@@ -31,6 +31,7 @@ CHOICES = {
     "ppo.grad_clip": ("per_network", "global"),
     "ppo.transition_coef_on": ("gate_ce", "alignment"),
     "ppo.normalizer_from": ("all", "command"),
+    "ppo.freeze": ("none", "motion"),
     "learner": ("ppo", "wm"),
     "wm.optimizer": ("adam", "muon"),
     "wm.expert_credit": ("blend", "regime"),
@@ -302,6 +303,11 @@ class PPOConfig:
     # states' normalized inputs; "command" keeps the tracking scale, get-up inputs then reach
     # the +-obs_clip. The critic's statistics take every step either way.
     normalizer_from: str = "all"
+    # A second training stage (not in the paper; both learners): "motion" holds the motion expert
+    # and its reference skip at their values, and the actor's observation statistics with them,
+    # while the gate, the recovery expert, the std and the critic learn: resume a tracking run
+    # (stage 1, env.reset.recovery_fraction=0) with the recovery half on. "none": all learn.
+    freeze: str = "none"
     obs_clip: float = 10.0            # normalized observations clipped to +-obs_clip
     # Observation normalizer update with the rollout's obs: after the epochs (default: the loss
     # then normalizes with the statistics the rollout acted with, so the PPO ratio and the approx
@@ -572,6 +578,8 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append(f"wm.policy_b2 must be in [0, 1), got {w.policy_b2}")
     if not w.policy_clip_value >= 0.0:
         errs.append(f"wm.policy_clip_value must be >= 0 (0: off), got {w.policy_clip_value}")
+    if p.freeze == "motion" and cfg.actor != "moe":
+        errs.append(f"ppo.freeze=motion holds the MoE actor's motion expert; actor {cfg.actor!r} has none")
     if cfg.learner == "wm" and w.expert_credit == "regime" and cfg.actor != "moe":
         errs.append(f"wm.expert_credit=regime routes the MoE experts' gradients; actor {cfg.actor!r} has none "
                     "(use wm.expert_credit=blend)")
@@ -607,7 +615,7 @@ def validate_config(cfg: TrainConfig) -> None:
               "env.regime.recovery_similarity": cfg.env.regime.recovery_similarity,
               "env.rewards.weight_units": cfg.env.rewards.weight_units,
               **{f"ppo.{k}": getattr(p, k) for k in ("schedule", "entropy_reduction", "grad_clip",
-                                                      "transition_coef_on", "normalizer_from")}}
+                                                      "transition_coef_on", "normalizer_from", "freeze")}}
     errs += [m for m in (choice_error(k, values[k]) for k in CHOICES) if m]
     if not cfg.env.action_clip > 0.0:
         errs.append(f"env.action_clip must be > 0, got {cfg.env.action_clip}")

@@ -1,6 +1,7 @@
 """What both learners (PPO, ``learning/ppo.py``; the world-model learner, ``learning/wm.py``) share
 around the env: the motion libraries of a config, the info keys a rollout keeps, the real-env
-metrics of a rollout, the env-step counter and the ahead-of-time compiled call."""
+metrics of a rollout, the env-step counter, the frozen experts of a second stage and the
+ahead-of-time compiled call."""
 
 from __future__ import annotations
 
@@ -43,10 +44,38 @@ def load_libraries(cfg: TrainConfig, robot: RobotSpec | None = None):
     return lib(cfg.motions), lib(cfg.getup_motions, cfg.segment_getups)
 
 
+# ====================================================================== frozen experts
+# ``ppo.freeze`` (a second training stage, not in the paper): the actor parameters that keep
+# their values. "motion": the motion expert and its reference skip, so the recovery half can be
+# added to a tracking policy (stage 1: ``env.reset.recovery_fraction=0``) without touching how
+# it tracks; the gate, the recovery expert, the std and the critic go on learning.
+FROZEN_MODULES = {"none": (), "motion": ("motion_expert", "reference_skip")}
+
+
+def frozen_mask(actor_params, freeze: str):
+    """Python bools shaped like ``actor_params``: True on the leaves ``freeze`` holds."""
+    names = FROZEN_MODULES[freeze]
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: any(getattr(k, "key", None) in names for k in path), actor_params)
+
+
+def without_frozen(grads, mask):
+    """The gradient with the frozen leaves zeroed (they add nothing to the clipped norm)."""
+    return jax.tree.map(lambda m, g: jnp.zeros_like(g) if m else g, mask, grads)
+
+
+def hold_frozen(new, old, mask):
+    """``new`` with the frozen leaves put back to ``old`` (the optimizer's momentum would move them)."""
+    return jax.tree.map(lambda m, n, o: o if m else n, mask, new, old)
+
+
 # ====================================================================== rollouts
 def normalizer_weights(cfg: TrainConfig, regime: jax.Array) -> jax.Array | None:
     """Each rollout step's weight in the actor's observation statistics (``ppo.normalizer_from``):
-    None (all steps) or 1 on the command regimes' steps, 0 on recovery ones."""
+    None (all steps) or 1 on the command regimes' steps, 0 on recovery ones; with ``ppo.freeze``
+    on, 0 everywhere (the frozen expert keeps the input scale it was trained on)."""
+    if cfg.ppo.freeze != "none":
+        return jnp.zeros(regime.shape, jnp.float32)
     if cfg.ppo.normalizer_from == "all":
         return None
     return (regime != RECOVERY).astype(jnp.float32)

@@ -48,8 +48,9 @@ from stablemimic_jax.robots import get_robot
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
 from stablemimic_jax.config import TrainConfig, check_choice, validate_config
-from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, load_libraries,
-                                             normalizer_weights, rollout_metrics)
+from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, frozen_mask,
+                                             hold_frozen, load_libraries, normalizer_weights, rollout_metrics,
+                                             without_frozen)
 from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, ppo_loss
 from stablemimic_jax.robots.spec import RobotSpec
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
@@ -306,12 +307,14 @@ class Trainer:
             params, opt_state = carry
             mb = self._shard(jax.tree.map(lambda x: jnp.take(x, idx, axis=1), batch), 1)
             (_, m), grads = grad_fn(params, self.networks, norm, mb, self.loss_config)
+            frozen = frozen_mask(params, p.freeze)  # ``ppo.freeze``: (the critic has no expert)
+            grads = without_frozen(grads, frozen)
             lr = opt_state.hyperparams["learning_rate"]
             if p.schedule == "adaptive":  # rsl_rl: KL of this minibatch sets the lr of this step
                 lr = adaptive_lr(lr, m["approx_kl"], p.desired_kl, p.lr_min, p.lr_max)
             opt_state = opt_state._replace(hyperparams={**opt_state.hyperparams, "learning_rate": lr})
             updates, opt_state = self.optimizer.update(grads, opt_state, params)
-            params = optax.apply_updates(params, updates)
+            params = hold_frozen(optax.apply_updates(params, updates), params, frozen)
             g_actor, g_critic = optax.tree.norm(grads["actor"]), optax.tree.norm(grads["critic"])
             m = dict(m, lr=lr, grad_norm=jnp.sqrt(g_actor ** 2 + g_critic ** 2), grad_norm_actor=g_actor,
                      grad_norm_critic=g_critic)

@@ -59,8 +59,9 @@ from stablemimic_jax.envs.regimes import RECOVERY, TRACKING
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.losses import gate_losses, masked_mean
-from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, load_libraries,
-                                             normalizer_weights, rollout_metrics)
+from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, frozen_mask,
+                                             hold_frozen, load_libraries, normalizer_weights, rollout_metrics,
+                                             without_frozen)
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, all_finite, strong_types
 from stablemimic_jax.robots import get_robot
 from stablemimic_jax.robots.spec import RobotSpec
@@ -636,6 +637,7 @@ class WMTrainer:
         starts = self._sample_starts(ts.buffer, k_s)
         grad_fn = jax.value_and_grad(self.imagine, has_aux=True)
         (loss, aux), g = grad_fn(ts.actor, ts.params, ts.model, ts, starts, k_i)
+        g = without_frozen(g, frozen_mask(ts.actor, self.cfg.ppo.freeze))
         upd, opt_state = self.opt["actor"].update(g, ts.opt_state["actor"], ts.actor)
         return optax.apply_updates(ts.actor, upd), opt_state, dict(aux, loss=loss, grad_norm=optax.tree.norm(g))
 
@@ -693,6 +695,9 @@ class WMTrainer:
             actor, opt_a, pm = self._policy_step(ts1, k_p)
             critic, opt_c, cm = self._fit_critic(ts1, pm["traj"], k_c)
             ema = jax.tree.map(lambda e, a: w.ema * e + (1.0 - w.ema) * a, ts.params["actor"], actor)
+            # ``ppo.freeze``: the frozen leaves stay the EMA's (the deployed ones), online and EMA alike
+            frozen = frozen_mask(actor, self.cfg.ppo.freeze)
+            actor, ema = hold_frozen(actor, ts.params["actor"], frozen), hold_frozen(ema, ts.params["actor"], frozen)
             new = ts.replace(model=model, actor=actor, params={"actor": ema, "critic": critic},
                              opt_state=dict(actor=opt_a, critic=opt_c, model=opt_m))
             return new, self._learn_metrics(mm, pm, cm)
