@@ -94,6 +94,20 @@ def test_fall_criterion():
     assert ev.fallen(np.array([[0, 0, 0.7]]), tilt61)[0]
 
 
+def test_fall_criterion_follows_the_command_down():
+    """A robot that follows its command into a crouch or a floor move (the command's own pelvis
+    below 0.5 m or past 60 deg) has not fallen; one 0.25 m below the command's pelvis has, and a
+    standing command keeps the absolute criterion."""
+    up = np.array([1.0, 0, 0, 0])
+    roll = np.array([np.cos(np.radians(65)), np.sin(np.radians(65)), 0, 0])   # 130 deg of tilt
+    robot = np.array([[0, 0, 0.45], [0, 0, 0.30], [0, 0, 0.15], [0, 0, 0.45], [0, 0, 0.75]])
+    rq = np.stack([up, roll, up, up, up])
+    cmd = np.array([[0, 0, 0.46], [0, 0, 0.29], [0, 0, 0.45], [0, 0, 0.80], [0, 0, 0.80]])
+    cq = np.stack([up, roll, up, up, up])
+    assert ev.fallen(robot, rq).tolist() == [True, True, True, True, False]
+    assert ev.fallen(robot, rq, cmd, cq).tolist() == [False, False, True, True, False]
+
+
 # ----------------------------------------------------------------------------- disturbances
 
 def test_disturbance_file_is_the_generator_output():

@@ -56,6 +56,11 @@ PUSH_DURATION_S = 0.2
 HORIZON_S = 20.0
 FALL_HEIGHT = 0.50
 FALL_TILT_DEG = 60.0
+# A frame in which the command itself is below FALL_HEIGHT or tilted past FALL_TILT_DEG (a deep
+# crouch, a floor move of the dance) is a fall only when the robot's pelvis is also this far below
+# the command's (BeyondMimic's anchor-height termination, 0.25 m): following the command down is
+# not falling.
+FALL_BELOW_COMMAND_M = 0.25
 RECOVER_HEIGHT_FRACTION = 0.8
 RECOVER_MPBPE_MM = 100.0
 RECOVER_WINDOW_S = 1.0

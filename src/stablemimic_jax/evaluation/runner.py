@@ -362,7 +362,8 @@ class Runner:
         wall = time.perf_counter() - t0
         div = rec["divergence"]
         met = tracking_metrics(rec, ref, rec["cmd_frame"])
-        fall = fallen(rec["root_pos"], rec["root_quat"])
+        cmd = rec["cmd_frame"]
+        fall = fallen(rec["root_pos"], rec["root_quat"], ref.key_pos[cmd, ROOT], ref.key_quat[cmd, ROOT])
         fall_idx = np.flatnonzero(fall[1:])
         gate = rec["gate"][:, 1]
         summary = {
