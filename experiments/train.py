@@ -105,6 +105,21 @@ def _resolve(paths: Sequence[str]) -> tuple[str, ...]:
     return tuple(str(Path(p).expanduser().resolve()) for p in paths)
 
 
+def statistics_drift_note(saved: Cfg.TrainConfig, cfg: Cfg.TrainConfig) -> str | None:
+    """A one-line note when a resume adds recovery resets to a run trained without them while the
+    actor's observation statistics still take every step (``ppo.normalizer_from=all``, no
+    ``ppo.freeze``): the get-up states then move the statistics the trained network was fit to.
+    Measured (README "The third GPU stretch"): a GPU stage 1 that tracked 6 of 8 dance clips fell
+    on 8 of 8 with its own weights and stage 2's statistics."""
+    added = saved.env.reset.recovery_fraction == 0.0 < cfg.env.reset.recovery_fraction
+    if not added or cfg.ppo.normalizer_from != "all" or cfg.ppo.freeze != "none":
+        return None
+    return ("note: this resume adds recovery resets to a run trained without them, and the actor's observation "
+            "statistics take every step (ppo.normalizer_from=all): the get-up states will move the statistics the "
+            "trained actor was fit to; --set ppo.normalizer_from=command keeps them on the command states "
+            "(README \"The third GPU stretch\")")
+
+
 def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
     """Config from the CLI (or from the checkpoint for --resume); raises ValueError."""
     fields: dict = {}
@@ -134,8 +149,12 @@ def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
         if moved:
             print(f"motions: {len(moved)} file(s) not at their saved paths, found by name here "
                   f"(first: {moved[0]})", flush=True)
+        saved = cfg
         cfg = Cfg.apply_overrides(cfg, args.overrides)
         Cfg.validate_config(cfg)
+        note = statistics_drift_note(saved, cfg)
+        if note:
+            print(note, flush=True)
         if cfg.iterations < src.iteration:
             raise ValueError(f"--iterations {cfg.iterations} is below the run's current iteration {src.iteration} "
                              f"({src.path}); give --iterations >= {src.iteration}")

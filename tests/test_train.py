@@ -1121,3 +1121,15 @@ def test_main_job_ends_on_a_summary_and_a_finished_resume_has_nothing_to_do(tiny
     T.train(cfg, run, resume=run, trainer=tr, tensorboard=False)
     assert "nothing to do: the run is at iteration 1 of 1" in capsys.readouterr().out
     assert _snapshot(run) == before
+
+
+def test_resume_adding_recovery_resets_notes_the_statistics_drift():
+    """Stage 2 of the two-stage recipe: a note only when the recovery resets are new and the
+    actor's statistics would take the get-up states."""
+    stage1 = Cfg.make_config("moe", "smoke", ["env.reset.recovery_fraction=0"])
+    stage2 = Cfg.apply_overrides(stage1, ["env.reset.recovery_fraction=0.5"])
+    assert "ppo.normalizer_from=command" in cli.statistics_drift_note(stage1, stage2)
+    assert cli.statistics_drift_note(stage1, Cfg.apply_overrides(stage2, ["ppo.normalizer_from=command"])) is None
+    assert cli.statistics_drift_note(stage1, Cfg.apply_overrides(stage2, ["ppo.freeze=motion"])) is None
+    assert cli.statistics_drift_note(stage2, stage2) is None
+    assert cli.statistics_drift_note(stage1, stage1) is None
