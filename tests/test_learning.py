@@ -269,6 +269,13 @@ def test_metrics_log_every_term_and_cause(small_trainer):
               "guard/nonfinite_update"):
         assert k in metrics
     assert float(metrics["guard/nonfinite_update"]) == 0.0
+    # the actor's statistics in two numbers: the newest frame's proprio and projected-gravity stds
+    lay = tr.env.layout
+    newest = np.asarray(ts.normalizer["actor"].std)[-lay.frame_size:]
+    np.testing.assert_allclose(float(metrics["normalizer/actor_gravity_std"]),
+                               newest[lay.frame_slice("projected_gravity")].mean(), rtol=1e-6)
+    np.testing.assert_allclose(float(metrics["normalizer/actor_proprio_std"]),
+                               newest[lay.group_slice("proprio")].mean(), rtol=1e-6)
 
 
 def test_nonfinite_update_is_skipped(small_trainer):

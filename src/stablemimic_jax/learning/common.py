@@ -92,6 +92,16 @@ INFO_KEYS = ("failed", "recovery_failed", "tracking_failed", "episode_length", "
 _mean_or_nan = functools.partial(masked_mean, empty=float("nan"))
 
 
+def normalizer_metrics(normalizer, layout) -> dict:
+    """The actor's observation statistics as two numbers per iteration, over the newest history
+    frame: the mean std of its proprio block and of the projected gravity. Get-up states entering
+    the statistics of a trained tracker show as a step in both (README "The third GPU stretch": in
+    a stage 2 the gravity's std grew 2.7x and broke the tracking; ``ppo.normalizer_from=command``)."""
+    newest = normalizer["actor"].std[-layout.frame_size:]
+    return {"normalizer/actor_proprio_std": jnp.mean(newest[layout.group_slice("proprio")]),
+            "normalizer/actor_gravity_std": jnp.mean(newest[layout.frame_slice("projected_gravity")])}
+
+
 def rollout_metrics(traj, actor: str) -> dict:
     """Means of one rollout of the real env (either learner): episodes, why they ended, every
     reward term per regime, regimes and gate weights. ``traj``: time-major ``rewards``, ``values``,

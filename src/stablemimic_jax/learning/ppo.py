@@ -49,8 +49,8 @@ from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, STEP_BASE, all_finite, env_steps_of, strong_types  # noqa: F401
 from stablemimic_jax.config import TrainConfig, check_choice, validate_config
 from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, frozen_mask,
-                                             hold_frozen, load_libraries, normalizer_weights, rollout_metrics,
-                                             without_frozen)
+                                             hold_frozen, load_libraries, normalizer_metrics, normalizer_weights,
+                                             rollout_metrics, without_frozen)
 from stablemimic_jax.learning.losses import PPOBatch, adaptive_lr, gae, ppo_loss
 from stablemimic_jax.robots.spec import RobotSpec
 from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
@@ -281,6 +281,7 @@ class Trainer:
         metrics = self._metrics(traj, lm, lr)
         metrics[GUARD_METRIC] = 1.0 - ok.astype(jnp.float32)
         metrics.update(_first_step_diagnostics(lm))
+        metrics.update(normalizer_metrics(new_norm, self.env.layout))
         ts = ts.replace(params=params, opt_state=opt_state, normalizer=new_norm, sampler=sampler, lr=lr,
                         iteration=ts.iteration + 1,
                         env_steps=add_env_steps(ts.env_steps, p.num_envs * p.rollout_steps), rng=rng)

@@ -60,8 +60,8 @@ from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.losses import gate_losses, masked_mean
 from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, frozen_mask,
-                                             hold_frozen, load_libraries, normalizer_weights, rollout_metrics,
-                                             without_frozen)
+                                             hold_frozen, load_libraries, normalizer_metrics, normalizer_weights,
+                                             rollout_metrics, without_frozen)
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, all_finite, strong_types
 from stablemimic_jax.robots import get_robot
 from stablemimic_jax.robots.spec import RobotSpec
@@ -713,16 +713,18 @@ class WMTrainer:
         fields = ("params", "actor", "model", "opt_state")
         ok = all_finite([getattr(new, f) for f in fields]) & all_finite(norm)
         kept = {f: jax.tree.map(lambda a, b: jnp.where(ok, a, b), getattr(new, f), getattr(ts, f)) for f in fields}
+        kept_norm = jax.tree.map(lambda a, b: jnp.where(ok, a, b), norm, ts.normalizer)
         m = rollout_metrics(traj, self.cfg.actor)
         m.update(lm)
         m["wm/ready"] = ready.astype(jnp.float32)
         m["wm/buffer_fill"] = ts.buffer.count.astype(jnp.float32) / ts.buffer.slots
+        m.update(normalizer_metrics(kept_norm, self.env.layout))
         m[GUARD_METRIC] = 1.0 - ok.astype(jnp.float32)
         m[f"{DIAG_PREFIX}loss"] = lm["loss/policy"]
         m[f"{DIAG_PREFIX}grad_norm_actor"] = lm["wm/grad_norm_actor"]
         m[f"{DIAG_PREFIX}grad_norm_critic"] = lm["wm/grad_norm_critic"]
         ts = ts.replace(**kept, sampler=jax.tree.map(lambda a, b: jnp.where(ok, a, b), sampler, ts.sampler),
-                        normalizer=jax.tree.map(lambda a, b: jnp.where(ok, a, b), norm, ts.normalizer),
+                        normalizer=kept_norm,
                         iteration=ts.iteration + 1, rng=rng)
         return strong_types(ts), m
 
