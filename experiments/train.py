@@ -169,8 +169,12 @@ def build_config(args: argparse.Namespace) -> Cfg.TrainConfig:
         fields["getup_motions"] = _resolve(args.getup_motions)
     if args.learner is not None:
         fields["learner"] = args.learner
-    return Cfg.make_config(args.method, args.preset or "full", list(args.overrides), num_envs=args.num_envs,
-                           **fields)
+    cfg = Cfg.make_config(args.method, args.preset or "full", list(args.overrides), num_envs=args.num_envs,
+                          **fields)
+    if cfg.ppo.freeze != "none":
+        raise ValueError(f"ppo.freeze={cfg.ppo.freeze} holds a trained motion expert and its observation statistics: "
+                         "give it with --resume (a fresh run would hold an untrained expert and unwarmed statistics)")
+    return cfg
 
 
 # README "Measured": one H100, moe at 4096 envs x 24 steps: rollout 0.74 s + update 0.06 s.

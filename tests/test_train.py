@@ -1133,3 +1133,9 @@ def test_resume_adding_recovery_resets_notes_the_statistics_drift():
     assert cli.statistics_drift_note(stage1, Cfg.apply_overrides(stage2, ["ppo.freeze=motion"])) is None
     assert cli.statistics_drift_note(stage2, stage2) is None
     assert cli.statistics_drift_note(stage1, stage1) is None
+
+
+def test_freeze_is_refused_on_a_fresh_run():
+    """``ppo.freeze`` holds a trained expert: a fresh run gets one error line, a resume may use it."""
+    with pytest.raises(ValueError, match="give it with --resume"):
+        cli.build_config(cli._parser().parse_args(["moe", "--preset", "smoke", "--set", "ppo.freeze=motion"]))
