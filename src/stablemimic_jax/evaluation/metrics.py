@@ -19,7 +19,8 @@ Recovery analysis of one trial of the recovery protocol (``eval_protocol``):
 
 * Fall: first frame (k >= 1) with pelvis height < 0.50 m or pelvis tilt (angle of the pelvis z
   axis to the vertical) > 60 deg, where the command's own pelvis is not (a crouch or floor move
-  of the dance), or is and the robot's pelvis is more than 0.25 m below it (:func:`fallen`). ``fell_before_push`` flags a fall before the push onset.
+  of the dance), or is and the robot's pelvis is more than 0.25 m below it (:func:`fallen`).
+  ``fell_before_push`` flags a fall before the push onset.
 * Success (recovered): a window of ``RECOVER_WINDOW_S`` = 1.0 s (50 consecutive frames), entirely
   after the fall frame and after the push has ended, ending within the horizon, in which every
   frame has pelvis height >= 0.8 x the command's pelvis height and MPBPE (B = 14) against the
@@ -53,8 +54,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stablemimic_jax import math as M
-from stablemimic_jax.evaluation.protocol import (DT, FALL_BELOW_COMMAND_M, FALL_HEIGHT, FALL_TILT_DEG, INIT_SECONDS, LIMBS,
-                                           RECOVER_HEIGHT_FRACTION, RECOVER_MPBPE_MM, RECOVER_WINDOW_S, ROOT,
+from stablemimic_jax.evaluation.protocol import (DT, FALL_BELOW_COMMAND_M, FALL_HEIGHT, FALL_TILT_DEG, INIT_SECONDS,
+                                           LIMBS, RECOVER_HEIGHT_FRACTION, RECOVER_MPBPE_MM, RECOVER_WINDOW_S, ROOT,
                                            SIM_DT, WINDOW_STEPS, Reference)
 
 if TYPE_CHECKING:
@@ -150,6 +151,13 @@ def fallen(root_pos, root_quat, cmd_root_pos=None, cmd_root_quat=None) -> np.nda
     cz = np.asarray(cmd_root_pos)[..., 2]
     cmd_down = (cz < FALL_HEIGHT) | (pelvis_tilt_deg(cmd_root_quat) > FALL_TILT_DEG)
     return out & (~cmd_down | (cz - z > FALL_BELOW_COMMAND_M))
+
+
+def rollout_fallen(rec: Mapping[str, Any], ref: Reference) -> np.ndarray:
+    """:func:`fallen` per frame of a rollout, against the command frames it was shown
+    (``rec["cmd_frame"]``)."""
+    cmd = rec["cmd_frame"]
+    return fallen(rec["root_pos"], rec["root_quat"], ref.key_pos[cmd, ROOT], ref.key_quat[cmd, ROOT])
 
 
 def first_run(mask: np.ndarray, length: int, start: int = 0) -> int | None:
@@ -291,8 +299,7 @@ def analyze_recovery(rec: Mapping[str, Any], ref: Reference, push: Push) -> dict
     False, no metric; its ``fall_frame`` is the detector's if it fired before the divergence."""
     nf = len(rec["root_pos"])
     div = rec.get("divergence")
-    cmd = rec["cmd_frame"]
-    fall = fallen(rec["root_pos"], rec["root_quat"], ref.key_pos[cmd, ROOT], ref.key_quat[cmd, ROOT])
+    fall = rollout_fallen(rec, ref)
     fall[0] = False
     idx = np.flatnonzero(fall)
     fall_frame = int(idx[0]) if len(idx) else None
@@ -305,6 +312,7 @@ def analyze_recovery(rec: Mapping[str, Any], ref: Reference, push: Push) -> dict
         return {**base, "fell": True, "success": False, "recovery_frame": None, "recovery_time_s": None,
                 "min_pelvis_height": None, "final_mpbpe": None, "window_complete": False,
                 "pelvis_displacement_to_recovery_m": None, **window_metrics(None)}
+    cmd = rec["cmd_frame"]
     err = mpbpe(rec["key_pos"], rec["root_quat"], ref.key_pos[cmd], ref.key_quat[cmd, ROOT])
     ok = (rec["root_pos"][:, 2] >= RECOVER_HEIGHT_FRACTION * ref.key_pos[cmd, ROOT, 2]) & (err < RECOVER_MPBPE_MM)
     win = int(round(RECOVER_WINDOW_S / DT))

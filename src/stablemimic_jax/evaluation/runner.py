@@ -62,7 +62,8 @@ import numpy as np
 from stablemimic_jax import math as M
 from stablemimic_jax.envs import features as F
 from stablemimic_jax.sim import physics as P
-from stablemimic_jax.evaluation.metrics import analyze_recovery, fallen, finite_mean, recovery_window, tracking_metrics
+from stablemimic_jax.evaluation.metrics import (analyze_recovery, fallen, finite_mean, recovery_window,  # noqa: F401
+                                               rollout_fallen, tracking_metrics)
 from stablemimic_jax.evaluation.protocol import (DIVERGE_DISTANCE_M, DIVERGE_JOINT_RAD, DIVERGE_QACC, DT, FLOOR_MARGIN,
                                            HORIZON_S, MUJOCO_BAD_WARNINGS, PUSH_DURATION_S, PUSH_ONSET_S, ROBOT, ROOT,
                                            Reference)
@@ -362,8 +363,7 @@ class Runner:
         wall = time.perf_counter() - t0
         div = rec["divergence"]
         met = tracking_metrics(rec, ref, rec["cmd_frame"])
-        cmd = rec["cmd_frame"]
-        fall = fallen(rec["root_pos"], rec["root_quat"], ref.key_pos[cmd, ROOT], ref.key_quat[cmd, ROOT])
+        fall = rollout_fallen(rec, ref)
         fall_idx = np.flatnonzero(fall[1:])
         gate = rec["gate"][:, 1]
         summary = {

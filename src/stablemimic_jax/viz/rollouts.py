@@ -150,8 +150,7 @@ def push_rollout(policy: Any = "random-moe", command: str | os.PathLike | Mappin
         if pobj.step < T:
             # the runner fixes the world direction from the torso yaw at the onset frame
             force[push_on] = pobj.world_force(_torso_quat(runner.model, rec["qpos"][pobj.step], runner.robot))
-    cmd = rec["cmd_frame"]
-    fallen = ev.fallen(rec["root_pos"], rec["root_quat"], ref.key_pos[cmd, ev.ROOT], ref.key_quat[cmd, ev.ROOT])
+    fallen = ev.rollout_fallen(rec, ref)
     fallen[0] = False
     summary = ev.analyze_recovery(rec, ref, pobj or ev.Push(0, 0, (1.0, 0.0), 0.0))
     state = state_labels(fallen, summary.get("recovery_frame") if summary["fell"] else None)
