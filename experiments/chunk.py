@@ -180,8 +180,14 @@ def resume_candidates(home: Path, policy_dir: Path | None = None, shared_runs: P
 
 
 def default_train_args(home: Path, source: Path | None = None) -> list[str]:
-    """Continue the newest resume source, else a fresh ``moe`` run on the 14 LAFAN1 clips."""
-    out = home / "runs" / RUN_NAME
+    """Continue the newest resume source, else a fresh ``moe`` run on the 14 LAFAN1 clips. The run
+    folder is ``<home>/runs/moe_lafan``, or for an explicit ``source`` one named after it
+    (``--source policies/wm_trk_lafan``: ``runs/wm_trk_lafan``)."""
+    name = RUN_NAME
+    if source is not None:
+        named = source.resolve()
+        name = (named.parent if named.name == "artifact" else named).name
+    out = home / "runs" / name
     if source is None:
         cands = resume_candidates(home)
         source = cands[0][1] if cands else None
@@ -190,7 +196,7 @@ def default_train_args(home: Path, source: Path | None = None) -> list[str]:
         if source == out.resolve():
             return ["--resume", str(out)]
         if out.exists():  # a stale run of an older source: keep it aside, never mix two runs
-            out.rename(out.with_name(f"{RUN_NAME}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
+            out.rename(out.with_name(f"{name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
         return ["--resume", str(source), "--out", str(out)]
     from stablemimic_jax.paths import lafan_dir
     lafan = lafan_dir().resolve()
@@ -204,6 +210,29 @@ def default_train_args(home: Path, source: Path | None = None) -> list[str]:
     return ["moe", "--motions", *map(str, dance), "--getup-motions", *map(str, getup), "--out", str(out)]
 
 
+PATH_OPTIONS = ("--out", "--resume", "--compile-cache")  # train's options that take one path
+PATHS_OPTIONS = ("--motions", "--getup-motions")        # and those that take several
+
+
+def absolute_paths(train_args: Sequence[str], cwd: Path | None = None) -> list[str]:
+    """``train_args`` with the paths of train's path options made absolute against ``cwd`` (the
+    caller's folder): the chunk's ``train`` runs in the frozen code folder, where a relative
+    ``--resume policies/wm_moe_lafan`` would name nothing."""
+    cwd = Path.cwd() if cwd is None else cwd
+    out, takes = [], 0  # takes: 1 = the next token is a path, 2 = every token up to the next option
+    for tok in train_args:
+        if tok.startswith("-"):
+            name, eq, val = tok.partition("=")
+            takes = 1 if name in PATH_OPTIONS else 2 if name in PATHS_OPTIONS else 0
+            if eq and takes:
+                tok, takes = f"{name}={cwd / Path(val).expanduser()}", 0
+            out.append(tok)
+            continue
+        out.append(str(cwd / Path(tok).expanduser()) if takes else tok)
+        takes = 0 if takes == 1 else takes
+    return out
+
+
 def start(home: Path, minutes: float, artifact_minutes: float, train_args: Sequence[str],
           wheels: Path | None = None, source: Path | None = None, python: str = sys.executable) -> dict:
     home.mkdir(parents=True, exist_ok=True)
@@ -212,7 +241,7 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
         raise ChunkError(f"a chunk is already running (pid {job['pid']}, log {job['log']}); poll it or wait")
     ensure_packages(wheels, python)
     code = freeze_code(home)
-    args = list(train_args) or default_train_args(home, source)
+    args = absolute_paths(train_args) or default_train_args(home, source)
     out_dir = Path(args[args.index("--out") + 1]) if "--out" in args else None
     if out_dir is None and "--resume" in args:
         out_dir = Path(args[args.index("--resume") + 1])

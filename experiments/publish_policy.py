@@ -89,6 +89,56 @@ def made_by(cfg: dict) -> str:
             + (" \\\n    --set " + " ".join(sets) if sets else ""))
 
 
+def _flat(cfg: dict, prefix: str = "") -> dict:
+    """``{"a.b": leaf}`` of a config dict (the ``--set`` keys), without the fields ``--set`` never takes."""
+    out = {}
+    for k, v in cfg.items():
+        if prefix == "" and k in _NOT_SET:
+            continue
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_changes(old: dict, new: dict) -> dict:
+    """``{"key": [old, new]}`` for every ``--set`` field a resumed chunk changed (a chunk that turned
+    the recovery half on, say): recorded in its ``chunks.json`` row, so a run trained in stages
+    says which settings each stage ran with."""
+    a, b = _flat(old), _flat(new)
+    return {k: [a.get(k), v] for k, v in b.items() if k in a and _set_value(a[k]) != _set_value(v)}
+
+
+def _revert(cfg: dict, changes: dict) -> dict:
+    """``cfg`` with each changed field set back to its value before the chunk."""
+    cfg = json.loads(json.dumps(cfg))
+    for key, (was, _) in changes.items():
+        *path, leaf = key.split(".")
+        node = cfg
+        for p in path:
+            node = node[p]
+        node[leaf] = was
+    return cfg
+
+
+def made_by_chunks(cfg: dict, chunks: list[dict]) -> str:
+    """The commands of a run grown in chunks: the first chunk's ``train`` line (the newest config
+    with the later chunks' changes undone), then one ``--resume ... --set`` line per chunk that
+    changed a setting."""
+    first = cfg
+    for c in reversed(chunks[1:]):
+        first = _revert(first, c.get("changed", {}))
+    lines = [made_by(first)]
+    for k, c in enumerate(chunks[1:], 2):
+        if c.get("changed"):
+            sets = " ".join(f"{key}={_set_value(new)}" for key, (_, new) in c["changed"].items())
+            lines.append(f"# chunk {k} (from iteration {c['iteration_from']}) resumed with:\n"
+                         f"python -m experiments.train --resume <chunk {k - 1}'s run> --out <run> --max-minutes M "
+                         f"--set {sets}")
+    return "\n".join(lines)
+
+
 def _sum_col(header, rows, name) -> float:
     if name not in header:
         return 0.0
@@ -165,6 +215,8 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
         if first > 0 and (out / "metrics.csv").is_file():
             header, rows = merge_curves(_metrics_rows(out / "metrics.csv", first), (header, rows), first)
         chunks = [c for c in old_chunks if c["iteration_to"] <= first] if first > 0 else []
+        old_cfg = (json.loads((out / "config.json").read_text())
+                   if first > 0 and chunks and (out / "config.json").is_file() else None)
         chunk = dict(chunk or {"date": time.strftime("%Y-%m-%d"), "device": device, "iteration_from": first,
                                "wall_minutes": _sum_col(header, [r for r in rows if int(float(r[0])) > first],
                                                         "time/iteration_s") / 60.0},
@@ -172,6 +224,10 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
                      reward_per_step=_last_value(header, rows, "rollout/reward"),
                      tracking_episode_length=_last_value(header, rows, "episode/length_tracking"))
         chunk["device"] = chunk.get("device") or device
+        changed = config_changes(old_cfg, cfg) if old_cfg else {}
+        chunk.pop("changed", None)
+        if changed:
+            chunk["changed"] = changed
         chunks.append(chunk)
         (tmp / "chunks.json").write_text(json.dumps(chunks, indent=2))
         if header:
@@ -223,7 +279,7 @@ curve so far){', `train_log.txt`' if log else ''}.
 
 ```bash
 # made by (the 14 LAFAN1 clips from ../shared/data/lafan1_g1; chunks of --max-minutes on fresh GPUs)
-{made_by(cfg)}
+{made_by_chunks(cfg, chunks)}
 python -m experiments.train --resume policies/{out.name} --out runs/{out.name} --max-minutes M   # continue
 python -m experiments.publish_policy runs/{out.name} --out policies/{out.name} --device "<GPU>"
 

@@ -894,6 +894,12 @@ def test_chunk_continues_the_newest_readable_source(tiny, tmp_path, monkeypatch)
     monkeypatch.setattr(chunk, "SHARED_RUNS", shared)
     assert chunk.default_train_args(home) == ["--resume", str((shared / "newer").resolve()),
                                               "--out", str(home / "runs" / "moe_lafan")]
+    # an explicit source names the run folder; that folder itself (a second chunk) resumes in place
+    assert chunk.default_train_args(home, policy) == ["--resume", str(policy.resolve()),
+                                                      "--out", str(home / "runs" / "moe_lafan")]
+    assert chunk.default_train_args(home, shared / "newer" / "artifact")[-1] == str(home / "runs" / "newer")
+    (home / "runs" / "newer").mkdir(parents=True)
+    assert chunk.default_train_args(home, home / "runs" / "newer") == ["--resume", str(home / "runs" / "newer")]
     monkeypatch.setattr(chunk, "SHARED_RUNS", tmp_path / "none")
     monkeypatch.setattr(chunk, "POLICY_DIR", tmp_path / "none")
     if LAFAN.is_dir():
@@ -928,7 +934,12 @@ def test_publish_merges_chunks_into_one_curve(tiny, tmp_path):
     run2 = tmp_path / "run2"
     T.train(dataclasses.replace(cfg, iterations=2), run2, resume=pol, trainer=tr, tensorboard=False)
     assert [r.split(",")[0] for r in (run2 / "metrics.csv").read_text().splitlines()[1:]] == ["2"]
-    assert publish_policy.main([str(as_chunk(run2, tmp_path / "c2", 1, 2, "GPU-B")), "--out", str(pol)]) == 0
+    c2 = as_chunk(run2, tmp_path / "c2", 1, 2, "GPU-B")
+    man = json.loads((c2 / "artifact" / "manifest.json").read_text())  # chunk 2 as a second stage
+    assert man["config"]["ppo"]["normalizer_from"] == "all"
+    man["config"]["ppo"]["normalizer_from"] = "command"
+    (c2 / "artifact" / "manifest.json").write_text(json.dumps(man))
+    assert publish_policy.main([str(c2), "--out", str(pol)]) == 0
     rows = (pol / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2"]
     assert rows[1] == (run / "metrics.csv").read_text().splitlines()[1]
@@ -937,6 +948,11 @@ def test_publish_merges_chunks_into_one_curve(tiny, tmp_path):
     assert chunks[1]["env_steps_to"] == TR.env_steps_of(C.restore_checkpoint(run2, tr.abstract_state()))
     readme = (pol / "README.md").read_text()
     assert "| 1 | 2026-12-17 | GPU-A | 1.5 | 0 -> 1 |" in readme and "| 2 | 2026-12-17 | GPU-B | 1.5 | 1 -> 2 |" in readme
+    # the stage's changed setting: in its chunk row, and as its own resume line under the first chunk's command
+    assert "changed" not in chunks[0] and chunks[1]["changed"] == {"ppo.normalizer_from": ["all", "command"]}
+    made = readme[readme.index("# made by"):readme.index("# continue")]
+    first_cmd, resumed = made.split("# chunk 2 (from iteration 1) resumed with:")
+    assert "normalizer_from" not in first_cmd and "--set ppo.normalizer_from=command" in resumed, made
     assert json.loads((pol / "artifact" / "manifest.json").read_text())["iteration"] == 2
     assert len([p for p in pol.iterdir() if p.name.startswith("artifact")]) == 1
     # a new run (from iteration 0) replaces the curve and the table
@@ -1139,3 +1155,19 @@ def test_freeze_is_refused_on_a_fresh_run():
     """``ppo.freeze`` holds a trained expert: a fresh run gets one error line, a resume may use it."""
     with pytest.raises(ValueError, match="give it with --resume"):
         cli.build_config(cli._parser().parse_args(["moe", "--preset", "smoke", "--set", "ppo.freeze=motion"]))
+
+
+def test_chunk_makes_train_paths_absolute(tmp_path):
+    """The chunk's `train` runs in its frozen code folder: the path options of the caller's train
+    args (`--resume policies/x`, `--motions a.csv b.csv`, `--out=runs/y`) become absolute against the
+    caller's folder, and nothing else changes (a preset, `--set` values, absolute paths)."""
+    from experiments import chunk
+
+    args = ["--resume", "policies/wm", "--out=runs/s2", "--motions", "a.csv", "d/b.csv", "--set",
+            "ppo.normalizer_from=command", "env.reset.recovery_fraction=0.5", "--getup-motions", "/abs/g.csv",
+            "--max-minutes", "3"]
+    got = chunk.absolute_paths(args, tmp_path)
+    assert got == ["--resume", str(tmp_path / "policies/wm"), f"--out={tmp_path / 'runs/s2'}", "--motions",
+                   str(tmp_path / "a.csv"), str(tmp_path / "d/b.csv"), "--set", "ppo.normalizer_from=command",
+                   "env.reset.recovery_fraction=0.5", "--getup-motions", "/abs/g.csv", "--max-minutes", "3"]
+    assert chunk.absolute_paths(["moe", "--learner", "wm"], tmp_path) == ["moe", "--learner", "wm"]
