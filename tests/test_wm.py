@@ -693,3 +693,47 @@ def test_ablation_table_means_per_iteration_window(tmp_path, capsys):
         assert AT.main([str(tmp_path / "a_metrics.csv.gz"), str(tmp_path / bad)]) == 2
         out, err = capsys.readouterr()
         assert out == "" and err.startswith("error: ") and bad in err and len(err.splitlines()) == 1, err
+
+
+def test_bptt_clip_bounds_each_trajectorys_cotangent(wm_tiny, monkeypatch):
+    """``wm.bptt_clip_ratio``: backward, each row's cotangent (its float leaves together) is scaled
+    to at most ratio x the batch median of the non-zero row norms; rows below keep theirs exactly,
+    integer leaves pass, 0 is off; wired into the imagined rollout (the policy gradient changes)."""
+    import copy
+
+    x = jnp.asarray([[1.0, 0.0], [0.0, 2.0], [3.0, 0.0], [0.0, 0.0], [100.0, 0.0]])  # row 4: the outlier
+    y = jnp.asarray([0.0, 0.0, 0.0, 0.0, 100.0])   # its second leaf: the row norm is over both
+
+    def grad(ratio):
+        def loss(xy):  # the integer leaf rides in the tree, as the imagined state's regime does
+            t = W.clip_trajectory_cotangents({"x": xy[0], "y": xy[1], "regime": jnp.arange(5)}, ratio)
+            return jnp.sum(t["x"] ** 2) / 2 + jnp.sum(t["y"] ** 2) / 2 + jnp.sum(t["regime"]) * 0.0
+        return jax.grad(loss)((x, y))
+
+    gx, gy = grad(0.0)
+    np.testing.assert_array_equal(np.asarray(gx), np.asarray(x))  # off: the plain gradient
+    gx, gy = grad(2.0)
+    rows = np.concatenate([np.asarray(gx), np.asarray(gy)[:, None]], axis=1)
+    plain = np.linalg.norm(np.concatenate([np.asarray(x), np.asarray(y)[:, None]], axis=1), axis=1)
+    med = np.median(plain[plain > 0])  # of rows 0, 1, 2, 4 (row 3 is zero and left out)
+    np.testing.assert_array_equal(rows[:4], np.concatenate([np.asarray(x), np.asarray(y)[:, None]], axis=1)[:4])
+    np.testing.assert_allclose(np.linalg.norm(rows[4]), 2.0 * med, rtol=1e-6)  # the outlier: capped
+    np.testing.assert_allclose(rows[4] / np.linalg.norm(rows[4]), [2 ** -0.5, 0.0, 2 ** -0.5], rtol=1e-6)
+    with pytest.raises(ValueError, match="wm.bptt_clip_ratio"):
+        Cfg.validate_config(Cfg.apply_overrides(wm_tiny[0], ["wm.bptt_clip_ratio=0.5"]))
+
+    cfg, tr = wm_tiny
+    ts = tr.init(warmup=False)
+    starts = jax.tree.map(lambda a: a[: cfg.wm.policy_batch], W.compact_state(ts.env_state))
+    seen = []  # wired into every imagined step, on the state (traced once, not compiled)
+    real = W.clip_trajectory_cotangents
+
+    def spy(tree, ratio):
+        seen.append((ratio, sorted(tree.keys()) if isinstance(tree, dict) else type(tree).__name__))
+        return real(tree, ratio)
+    monkeypatch.setattr(W, "clip_trajectory_cotangents", spy)
+    t = copy.copy(tr)
+    t.cfg = Cfg.apply_overrides(cfg, ["wm.bptt_clip_ratio=4"])
+    jax.eval_shape(lambda a: t.imagine(a, ts.params, ts.model, ts, starts, jax.random.PRNGKey(3))[0], ts.actor)
+    assert len(seen) == 1 and seen[0][0] == 4.0, seen  # the scan's body, traced once
+    assert seen[0][1] == type(ts.env_state).__name__, seen

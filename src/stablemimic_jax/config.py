@@ -414,6 +414,16 @@ class WMConfig:
     # the tracking ones on CPU; < 1 keeps them from setting the actor's step. The gate losses are
     # unweighted.
     recovery_objective_weight: float = 1.0
+    # Per-trajectory clip of the backpropagation through time (0: off). At every imagined step, each
+    # start's cotangent on the imagined state (its float leaves together) is scaled down to at most
+    # this many times the batch median of those norms, so a few chaotic trajectories cannot set the
+    # batch's gradient direction (`clip_trajectory_cotangents`). The H100 stage 2 of
+    # `policies/wm_moe_two_stage` had 14 bursts of actor-gradient norms of 300x to 2.6e6x its median
+    # (its stage 1: at most 9x); of the 11 that came while the real reward per step stood at
+    # +0.03-0.07, 9 were followed within 15 iterations by it falling below 0
+    # (`docs/gpu_h100_stage2/grad_spikes.py`). The batch-global norm clip (``policy_max_grad_norm``)
+    # bounds the step, not its direction.
+    bptt_clip_ratio: float = 0.0
     # Which expert the imagined return's gradient trains (the MoE actor): "blend" (default) as the
     # gate blends them, so the motion expert also learns from get-up states in proportion to its
     # gate weight there; "regime": the privileged regime label routes it, the motion expert
@@ -576,6 +586,9 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append(f"wm.imagine_noise must be >= 0 or -1 (the collection's action_noise), got {w.imagine_noise}")
     if not 0.0 <= w.policy_b2 < 1.0:
         errs.append(f"wm.policy_b2 must be in [0, 1), got {w.policy_b2}")
+    if not (w.bptt_clip_ratio == 0.0 or 1.0 <= w.bptt_clip_ratio < float("inf")):
+        errs.append(f"wm.bptt_clip_ratio must be 0 (off) or a finite ratio >= 1 to the batch median, "
+                    f"got {w.bptt_clip_ratio}")
     if not w.policy_clip_value >= 0.0:
         errs.append(f"wm.policy_clip_value must be >= 0 (0: off), got {w.policy_clip_value}")
     if p.freeze == "motion" and cfg.actor != "moe":

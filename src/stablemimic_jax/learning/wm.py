@@ -260,6 +260,41 @@ def start_kind(state: dict, kind: str):
     return tracking if kind == "tracking" else tracking & (state["start_library"] == 0)
 
 
+@jax.custom_vjp
+def _clip_rows(leaves: tuple, ratio):
+    return leaves
+
+
+def _clip_rows_fwd(leaves, ratio):
+    return leaves, ratio
+
+
+def _clip_rows_bwd(ratio, cts):
+    norm = jnp.sqrt(sum(jnp.sum(jnp.square(c.reshape(c.shape[0], -1)), axis=1) for c in cts))
+    cap = ratio * jnp.nanmedian(jnp.where(norm > 0.0, norm, jnp.nan))  # all zero: NaN, nothing clipped
+    scale = jnp.where(norm > cap, cap / jnp.maximum(norm, 1e-30), 1.0)
+    return tuple(c * scale.reshape((-1,) + (1,) * (c.ndim - 1)).astype(c.dtype) for c in cts), jnp.zeros_like(ratio)
+
+
+_clip_rows.defvjp(_clip_rows_fwd, _clip_rows_bwd)
+
+
+def clip_trajectory_cotangents(tree, ratio: float):
+    """Identity forward. Backward (``wm.bptt_clip_ratio``): each row's (the leading batch axis)
+    cotangent, its norm taken over all float leaves of ``tree`` together, scaled down to at most
+    ``ratio`` x the batch median of the non-zero row norms; rows below keep theirs exactly. Applied
+    to the imagined state at every step, it bounds each trajectory's share of the policy gradient
+    through time; ``ratio`` 0 returns ``tree`` untouched."""
+    if ratio <= 0.0:
+        return tree
+    leaves, treedef = jax.tree.flatten(tree)
+    idx = [i for i, x in enumerate(leaves) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
+    clipped = _clip_rows(tuple(leaves[i] for i in idx), jnp.asarray(ratio, jnp.float32))
+    for i, x in zip(idx, clipped):
+        leaves[i] = x
+    return jax.tree.unflatten(treedef, leaves)
+
+
 def make_optimizer(lr: float, max_grad_norm: float, kind: str = "adam", b2: float = 0.999,
                    clip_value: float = 0.0) -> optax.GradientTransformation:
     """Gradient-norm clip, then (``clip_value`` > 0) an elementwise clip to +-clip_value, then Adam
@@ -614,6 +649,7 @@ class WMTrainer:
         @jax.checkpoint
         def body(carry, k):
             state, weight, disc, ret = carry
+            state = clip_trajectory_cotangents(state, w.bptt_clip_ratio)
             nxt, out = vstep(actor_params, params, model, ts, state, jax.random.split(k, B))
             cont = out["soft"] * (1.0 - out["hard_end"])
             ret = ret + disc * weight * out["reward"] + disc * gamma * weight * cont * out["timeout"] * out["next_value"]
