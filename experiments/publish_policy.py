@@ -72,17 +72,7 @@ def made_by(cfg: dict) -> str:
 
     preset = cfg.get("preset", "moe")
     base = config_to_dict(make_config(preset, cfg.get("size", "full")))
-
-    def diff(a, b, prefix=""):
-        for k, v in a.items():
-            if prefix == "" and k in _NOT_SET:
-                continue
-            if isinstance(v, dict) and isinstance(b.get(k), dict):
-                yield from diff(v, b[k], f"{prefix}{k}.")
-            elif k in b and _set_value(v) != _set_value(b[k]):
-                yield f"{prefix}{k}={_set_value(v)}"
-
-    sets = list(diff(cfg, base))
+    sets = [f"{k}={_set_value(new)}" for k, (_, new) in config_changes(base, cfg).items()]
     learner = " --learner wm" if cfg.get("learner", "ppo") == "wm" else ""
     return (f"python -m experiments.train {preset}{learner} --motions <{len(cfg.get('motions', []))} command CSVs> "
             f"--getup-motions <{len(cfg.get('getup_motions', []))} get-up CSVs> --max-minutes M"
@@ -103,9 +93,10 @@ def _flat(cfg: dict, prefix: str = "") -> dict:
 
 
 def config_changes(old: dict, new: dict) -> dict:
-    """``{"key": [old, new]}`` for every ``--set`` field a resumed chunk changed (a chunk that turned
-    the recovery half on, say): recorded in its ``chunks.json`` row, so a run trained in stages
-    says which settings each stage ran with."""
+    """``{"key": [old, new]}`` for every ``--set`` field that differs from ``old`` to ``new``: a
+    resumed chunk's changes (a chunk that turned the recovery half on, say), recorded in its
+    ``chunks.json`` row so a run trained in stages says which settings each stage ran with; and
+    (`made_by`) a run's ``--set`` against its preset."""
     a, b = _flat(old), _flat(new)
     return {k: [a.get(k), v] for k, v in b.items() if k in a and _set_value(a[k]) != _set_value(v)}
 
@@ -225,7 +216,6 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
                      tracking_episode_length=_last_value(header, rows, "episode/length_tracking"))
         chunk["device"] = chunk.get("device") or device
         changed = config_changes(old_cfg, cfg) if old_cfg else {}
-        chunk.pop("changed", None)
         if changed:
             chunk["changed"] = changed
         chunks.append(chunk)
