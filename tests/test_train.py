@@ -279,6 +279,11 @@ def test_checkpoint_to_deployable_policy_and_onnx(tiny, tmp_path):
     mean, _, aux = tr.networks.actor_apply(params, N.normalize(jnp.asarray(obs), norm["actor"], cfg.ppo.obs_clip))
     np.testing.assert_allclose(mean_onnx, np.asarray(mean), rtol=1e-5, atol=1e-5)  # float32 parity
     np.testing.assert_allclose(gate_onnx, np.asarray(aux["gate_weights"]), atol=1e-5)
+    # a PPO run has one actor: asking for the world-model learner's online one is one error line
+    with pytest.raises(C.CheckpointError, match="ppo run has one actor"):
+        C.load_checkpoint_params(run, actor="online")
+    assert export_cli.main([str(run), "--actor", "online", "--out", str(tmp_path / "x.onnx")]) == 2
+    assert not (tmp_path / "x.onnx").exists()
 
 
 # ---------------------------------------------------------------------------------- run management: fast

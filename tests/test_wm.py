@@ -301,6 +301,16 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
     from experiments import export
     assert export.main([str(tmp_path / "a"), "--out", str(tmp_path / "p.onnx")]) == 0
     assert (tmp_path / "p.onnx").stat().st_size > 1_000_000
+    # --actor online: the online actor, from the checkpoint and from the artifact alike; the EMA is the default
+    from stablemimic_jax.runs.checkpoint import load_checkpoint_params
+    host = lambda t: [np.asarray(x) for x in jax.tree.leaves(t)]  # noqa: E731
+    for src in (tmp_path / "a", tmp_path / "a" / "artifact"):
+        for which, want in (("online", a.actor), ("ema", a.params["actor"])):
+            _, got, _, _ = load_checkpoint_params(src, actor=which)
+            for x, y in zip(host(got), host(want)):
+                assert np.array_equal(x, y), (src, which)
+    assert export.main([str(tmp_path / "a"), "--actor", "online", "--out", str(tmp_path / "o.onnx")]) == 0
+    assert (tmp_path / "o.onnx").read_bytes() != (tmp_path / "p.onnx").read_bytes()
 
 
 def test_freeze_motion_holds_the_deployed_motion_expert(wm_tiny):

@@ -306,8 +306,8 @@ def restore_artifact(path: str | os.PathLike, trainer):
     return strong_types(ts)
 
 
-def deployable_from_artifact(art: Path):
+def deployable_from_artifact(art: Path, actor: str = "ema"):
     """``(actor kind, params, normalizer params, gate tau)`` of an artifact folder (see
     ``checkpoint.load_checkpoint_params``)."""
-    _, arrays = read_artifact(art, only=(".params", ".normalizer"))
-    return deployable_from_lookup(artifact_config(art), arrays.get, art)
+    _, arrays = read_artifact(art, only=(".params", ".normalizer") + ((".actor",) if actor == "online" else ()))
+    return deployable_from_lookup(artifact_config(art), arrays.get, art, actor)

@@ -27,6 +27,7 @@ finiteness check, the deployable part by leaf path) is :mod:`stablemimic_jax.run
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import re
@@ -263,7 +264,7 @@ def restore_checkpoint(path: str | os.PathLike, target):
     return restore_latest(path, target)[1]
 
 
-def _deployable_from_checkpoint(ck: Path):
+def _deployable_from_checkpoint(ck: Path, actor: str = "ema"):
     ocp = _orbax()
 
     meta = _sidecar(ck)
@@ -279,22 +280,26 @@ def _deployable_from_checkpoint(ck: Path):
             raise StructureError(f"{ck}: checkpoint has no {key} (saved by another version of the trainer?)")
         return arrays.get(f"leaf_{saved[key]:05d}")
 
-    return deployable_from_lookup(cfg, lookup, ck)
+    return deployable_from_lookup(cfg, lookup, ck, actor)
 
 
-def load_checkpoint_params(path: str | os.PathLike):
+def load_checkpoint_params(path: str | os.PathLike, actor: str = "ema"):
     """The deployable part of a run, without building the env: ``(actor kind, params,
     normalizer params, gate tau)``. ``path``: a checkpoint dir, a run folder (its newest readable
     checkpoint, healing as ``restore_checkpoint``), or a resume artifact / a folder holding one
-    (used when there is no ``checkpoints/``). Used by export and evaluation."""
+    (used when there is no ``checkpoints/``). Used by export and evaluation. ``actor``: "ema" (the
+    deployed one) or "online" (a ``--learner wm`` run's online actor; ``files.deployable_from_lookup``)."""
     from stablemimic_jax.runs import artifact as A
+    from stablemimic_jax.runs.files import ACTORS
 
+    if actor not in ACTORS:
+        raise ValueError(f"actor {actor!r}: expected one of {', '.join(ACTORS)}")
     p = Path(path)
     if not (CKPT_RE.match(p.name) and p.is_dir()) and not complete_checkpoints(p):
         art = A.find_artifact(p)
         if art is not None:
-            return A.deployable_from_artifact(art)
-    return _heal(p, _deployable_from_checkpoint)[1]
+            return A.deployable_from_artifact(art, actor)
+    return _heal(p, functools.partial(_deployable_from_checkpoint, actor=actor))[1]
 
 
 # ====================================================================== what --resume points at
