@@ -282,8 +282,10 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
     last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None)}
     for k in ("loss/model", "loss/policy", "loss/critic", "wm/imagined_return", "wm/imagined_survival",
               "wm/model_loss_step_1", "wm/model_loss_step_3", "wm/grad_norm_actor", "reward/tracking",
-              "episode/finished", "normalizer/actor_proprio_std", "normalizer/actor_gravity_std"):
+              "episode/finished", "normalizer/actor_proprio_std", "normalizer/actor_gravity_std",
+              "wm/update_norm_actor", "wm/ema_gap_actor"):
         assert k in last and np.isfinite(last[k]), k
+    assert last["wm/update_norm_actor"] > 0.0 and 0.0 < last["wm/ema_gap_actor"] < 1.0
     assert {"wm/model_loss_command", "wm/model_loss_recovery"} <= set(rows[-1])  # NaN when a kind drew no window
     assert last["wm/grad_norm_actor"] > 0.0 and last["wm/ready"] == 1.0
     # the EMA actor (evaluated, exported) moved from its init, towards the online actor

@@ -26,7 +26,9 @@ One iteration (``WMTrainer``; ``config.WMConfig`` holds every number), one compi
     ``_fit_critic``  **fit the critic** ``critic_fits`` times on the imagined TD(lambda) targets
                      (``wm.critic_from="command"``: only those of rollouts from command starts);
     EMA              ``params["actor"]`` is the EMA (``wm.ema``) of the online actor: the policy
-                     evaluated and exported (export / evaluate / render read ``params`` as for PPO);
+                     evaluated and exported (export / evaluate / render read ``params`` as for PPO;
+                     ``export --actor online`` takes the online one); logged: ``wm/ema_gap_actor``
+                     (||EMA - online|| / ||online||) and ``wm/update_norm_actor`` (the Adam step);
     ``_guard``       a non-finite update is skipped (state kept), as PPO's.
 
 The world model (`WorldModel`, a LayerNorm MLP) reads heading-invariant robot features (root
@@ -675,7 +677,8 @@ class WMTrainer:
         (loss, aux), g = grad_fn(ts.actor, ts.params, ts.model, ts, starts, k_i)
         g = without_frozen(g, frozen_mask(ts.actor, self.cfg.ppo.freeze))
         upd, opt_state = self.opt["actor"].update(g, ts.opt_state["actor"], ts.actor)
-        return optax.apply_updates(ts.actor, upd), opt_state, dict(aux, loss=loss, grad_norm=optax.tree.norm(g))
+        return optax.apply_updates(ts.actor, upd), opt_state, dict(aux, loss=loss, grad_norm=optax.tree.norm(g),
+                                                                   update_norm=optax.tree.norm(upd))
 
     # ------------------------------------------------------------------ critic
     def _lambda_targets(self, traj):
@@ -736,7 +739,11 @@ class WMTrainer:
             actor, ema = hold_frozen(actor, ts.params["actor"], frozen), hold_frozen(ema, ts.params["actor"], frozen)
             new = ts.replace(model=model, actor=actor, params={"actor": ema, "critic": critic},
                              opt_state=dict(actor=opt_a, critic=opt_c, model=opt_m))
-            return new, self._learn_metrics(mm, pm, cm)
+            lm = self._learn_metrics(mm, pm, cm)
+            # how far the deployed EMA sits from the online actor, relative to the online actor's norm
+            lm["wm/ema_gap_actor"] = (optax.tree.norm(jax.tree.map(jnp.subtract, ema, actor))
+                                      / jnp.maximum(optax.tree.norm(actor), 1e-12))
+            return new, lm
 
         def wait(ts):
             return ts, jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype),
@@ -774,6 +781,7 @@ class WMTrainer:
              "wm/imagined_return": jnp.mean(pm["ret"]), "wm/imagined_reward": jnp.mean(traj["reward"]),
              "wm/imagined_survival": jnp.mean(pm["final_weight"]), "wm/critic_target": cm["target"],
              "wm/grad_norm_model": mm["grad_norm"][-1], "wm/grad_norm_actor": pm["grad_norm"],
+             "wm/update_norm_actor": pm["update_norm"],  # the optimizer's step on the online actor
              "wm/grad_norm_critic": cm["grad_norm"][-1]}
         for k, v in enumerate(mm["per_step"][-1]):
             m[f"wm/model_loss_step_{k + 1}"] = v
