@@ -11,7 +11,8 @@ A run dir / checkpoint is read with ``stablemimic_jax.runs.checkpoint.load_check
 4: input ``obs`` ``(batch, history x 221)``, ``observation.history`` in ``policy.json``;
 ``--history`` for ``--random``). ``--actor online`` exports a ``--learner wm`` run's online actor
 instead of its EMA (the default, the one the learner deploys): the EMA averages parameters across
-the online actor's crashes and can land off both (the fifth GPU stretch's posture arm). Non-finite parameters or normalizer statistics are refused.
+the online actor's crashes and can land off both (the fifth GPU stretch's posture arm). Non-finite
+parameters or normalizer statistics are refused.
 Errors print one line ``error: <message>``, write nothing and exit 2.
 """
 

@@ -290,10 +290,9 @@ def load_checkpoint_params(path: str | os.PathLike, actor: str = "ema"):
     (used when there is no ``checkpoints/``). Used by export and evaluation. ``actor``: "ema" (the
     deployed one) or "online" (a ``--learner wm`` run's online actor; ``files.deployable_from_lookup``)."""
     from stablemimic_jax.runs import artifact as A
-    from stablemimic_jax.runs.files import ACTORS
+    from stablemimic_jax.runs.files import check_actor
 
-    if actor not in ACTORS:
-        raise ValueError(f"actor {actor!r}: expected one of {', '.join(ACTORS)}")
+    check_actor(actor)  # here, before _heal, which would take a bad name for a corrupt checkpoint
     p = Path(path)
     if not (CKPT_RE.match(p.name) and p.is_dir()) and not complete_checkpoints(p):
         art = A.find_artifact(p)

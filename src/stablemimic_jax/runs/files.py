@@ -86,6 +86,12 @@ def check_finite(ts, what: str) -> None:
 ACTORS = ("ema", "online")
 
 
+def check_actor(actor: str) -> None:
+    """ValueError unless ``actor`` names one of a run's actors (``ACTORS``)."""
+    if actor not in ACTORS:
+        raise ValueError(f"actor {actor!r}: expected one of {', '.join(ACTORS)}")
+
+
 def deployable_from_lookup(cfg, lookup: Callable[[str], Any], where: Path, actor: str = "ema"):
     """``(actor kind, params, normalizer, gate tau)`` of a config, each leaf read by its path
     (``.params['actor']...``) through ``lookup``; a missing or mis-shaped leaf: StructureError.
@@ -93,12 +99,11 @@ def deployable_from_lookup(cfg, lookup: Callable[[str], Any], where: Path, actor
     ``actor``: "ema" (``params['actor']``: PPO's one actor, the world-model learner's EMA, the one
     evaluated and exported) or "online" (the world-model learner's online actor, ``.actor``, the one
     that collected and was updated; its EMA can differ from it, see the README's fifth GPU stretch)."""
-    if actor not in ACTORS:
-        raise ValueError(f"actor {actor!r}: expected one of {', '.join(ACTORS)}")
+    check_actor(actor)
     if actor == "online":
         if getattr(cfg, "learner", "ppo") != "wm":
             raise StructureError(f"{where}: a {getattr(cfg, 'learner', 'ppo')} run has one actor; "
-                             "the online actor is the world-model learner's (--learner wm)")
+                                 "the online actor is the world-model learner's (--learner wm)")
         inner = lookup
         ema_prefix = ".params['actor']"
         lookup = lambda key: inner(".actor" + key[len(ema_prefix):] if key.startswith(ema_prefix) else key)  # noqa: E731
