@@ -1,9 +1,10 @@
 """Grow one training run across short, preemptible GPU stretches: a detached chunk runner.
 
     python -m experiments.chunk start [--minutes M] [--artifact-minutes N] [--home DIR] [--wheels DIR]
-                                      [--source PATH] [-- TRAIN ARGS...]
+                                      [--source PATH] [--bundle DIR] [-- TRAIN ARGS...]
     python -m experiments.chunk poll SECONDS [--home DIR]
     python -m experiments.chunk collect DIR [--home DIR] [--log-lines N]
+    python -m experiments.chunk pack DIR --source RUN [--wheels DIR] [--clips DIR]
 
 ``start`` makes a machine ready and starts one chunk of training, detached:
   1. installs the missing packages from a folder of wheels (``--wheels``, default ``.whl/`` of
@@ -25,6 +26,11 @@ artifact. Exit status 0 while it runs or after it finished well, else the job's 
 ``metrics.csv``, ``config.json``, ``train_log_tail.txt`` and ``chunk.json`` (date, GPU, minutes,
 iterations from -> to; the row ``publish_policy`` adds to the policy's chunk table): at most 8
 files of at most 16 MiB. ``train --resume DIR`` continues from it on any machine.
+``pack DIR --source RUN`` (here, before a stretch) makes one bundle of what a bare GPU machine
+needs: the wheels installed and stripped (``site.tar.xz``), the clips (``clips.tar.xz``) and the
+run to continue (``<run name>/``: its artifact and config), about 54 MB with a world-model artifact,
+so a stretch is one device call (``start --bundle DIR``) instead of one to stage the wheels and
+clips and a second to start.
 """
 
 from __future__ import annotations
@@ -63,12 +69,14 @@ def default_home() -> Path:
 
 
 # ====================================================================== start
-def ensure_packages(wheels: Path | None, python: str = sys.executable) -> list[str]:
+def ensure_packages(wheels: Path | None, python: str = sys.executable, path: Sequence[Path] = ()) -> list[str]:
     """Install the wheels of ``wheels`` (no index, no deps) when a needed module is missing;
-    returns the modules that were missing."""
+    returns the modules that were missing. ``path``: folders put first on the probe's PYTHONPATH
+    (a bundle's unpacked site)."""
     probe = "import importlib, sys\nmissing=[]\nfor m in sys.argv[1:]:\n    try: importlib.import_module(m)\n" \
             "    except Exception: missing.append(m)\nprint('MISSING:' + ' '.join(missing))"
-    out = subprocess.run([python, "-c", probe, *NEEDED_MODULES], capture_output=True, text=True, check=True)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([*map(str, path), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    out = subprocess.run([python, "-c", probe, *NEEDED_MODULES], capture_output=True, text=True, check=True, env=env)
     # (importing mujoco.mjx may print its own lines, e.g. about warp, to stdout)
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("MISSING:")][-1]
     missing = line.removeprefix("MISSING:").split()
@@ -234,12 +242,25 @@ def absolute_paths(train_args: Sequence[str], cwd: Path | None = None) -> list[s
 
 
 def start(home: Path, minutes: float, artifact_minutes: float, train_args: Sequence[str],
-          wheels: Path | None = None, source: Path | None = None, python: str = sys.executable) -> dict:
+          wheels: Path | None = None, source: Path | None = None, python: str = sys.executable,
+          bundle: Path | None = None) -> dict:
+    """``bundle`` (a ``pack`` folder): its site goes first on the train's PYTHONPATH, its clips are
+    ``STABLEMIMIC_LAFAN_DIR``, and without TRAIN ARGS or ``source`` its run is the one continued."""
     home.mkdir(parents=True, exist_ok=True)
     job = _read_job(home, missing_ok=True)
     if job and _alive(home, job):
         raise ChunkError(f"a chunk is already running (pid {job['pid']}, log {job['log']}); poll it or wait")
-    ensure_packages(wheels, python)
+    extra_env: dict[str, str] = {}
+    site: list[Path] = []
+    if bundle is not None:
+        b = unpack_bundle(bundle, home)
+        site = [b["site"]]
+        sys.path.insert(0, str(b["site"]))  # this process reads artifacts too (mujoco-free, but the same packages)
+        extra_env["STABLEMIMIC_LAFAN_DIR"] = str(b["clips"])
+        os.environ["STABLEMIMIC_LAFAN_DIR"] = str(b["clips"])  # default_train_args' fresh-run branch reads it
+        if source is None:
+            source = b["run"]
+    ensure_packages(wheels, python, site)
     code = freeze_code(home)
     args = absolute_paths(train_args) or default_train_args(home, source)
     out_dir = Path(args[args.index("--out") + 1]) if "--out" in args else None
@@ -250,8 +271,7 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
     log = home / "train_log.txt"
     rc_file = home / "job.rc"
     rc_file.unlink(missing_ok=True)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code / "src"), str(code)]), PYTHONUNBUFFERED="1")
-    env.setdefault("MUJOCO_GL", "disable")
+    env = train_env(code, site, extra_env)
     shell = f'{" ".join(_q(c) for c in cmd)}; echo $? > {_q(str(rc_file))}'
     with open(log, "ab") as f:
         f.write(f"\n=== chunk start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(cmd)}\n".encode())
@@ -266,6 +286,14 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
     print(f"started chunk: pid {proc.pid}, code {code.name}, run {out_dir}, log {log}", flush=True)
     print("  " + " ".join(cmd), flush=True)
     return job
+
+
+def train_env(code: Path, site: Sequence[Path] = (), extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The chunk's ``train`` environment: the frozen code, then a bundle's site, on PYTHONPATH."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code / "src"), str(code), *map(str, site)]),
+               PYTHONUNBUFFERED="1", **(extra or {}))
+    env.setdefault("MUJOCO_GL", "disable")
+    return env
 
 
 def _q(s: str) -> str:
@@ -404,6 +432,131 @@ def collect(home: Path, dest: Path, log_lines: int = 400) -> list[Path]:
     return out
 
 
+# ====================================================================== bundle
+# A device call carries at most 64 MiB. The wheels (21 MB), the 14 clips (25 MB of CSV) and a
+# world-model artifact (39 MB) do not fit in one as they are, so a stretch took two calls: one to
+# stage the wheels and the clips in /tmp, one to start. A machine taken back between them (two of
+# the sixth stretch's three starts) lost the first. `pack` makes one call enough: the wheels are
+# installed here and stripped of what training never imports, then xz-compressed with the clips.
+BUNDLE_FILE = "bundle.json"
+CALL_LIMIT_BYTES = 64 * 2**20
+SITE_STRIP = ("mujoco/mjx/test_data", "mujoco/doc")  # 16 MB of test models and 2.6 MB of docs
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_not_tracked(dest: Path) -> None:
+    """A bundle holds the LAFAN1 clips (CC BY-NC-ND): inside this repo it must be a git-ignored path."""
+    dest = dest.resolve()
+    if not dest.is_relative_to(REPO.resolve()) or _git("rev-parse", "--git-dir") is None:
+        return
+    r = subprocess.run(["git", "-C", str(REPO), "check-ignore", "-q", str(dest)], capture_output=True)
+    if r.returncode != 0:
+        raise ChunkError(f"{dest}: not a git-ignored path; a bundle holds the LAFAN1 clips (CC BY-NC-ND), which "
+                         f"must never be committed: pack under .carry/ (ignored)")
+
+
+def _tree_bytes() -> int | None:
+    """Bytes of what a device call sends of this tree besides carried paths (tracked and untracked,
+    not ignored, files); None without git."""
+    out = _git("ls-files", "-z", "--cached", "--others", "--exclude-standard")
+    if out is None:
+        return None
+    return sum((REPO / f).stat().st_size for f in out.split("\0") if f and (REPO / f).is_file())
+
+
+def pack(dest: Path, source: Path, wheels: Path, clips: Path, python: str = sys.executable) -> dict:
+    """Write the bundle ``dest``: ``site.tar.xz`` (the wheels, pip-installed into one folder,
+    without ``SITE_STRIP`` and ``__pycache__``), ``clips.tar.xz`` (``clips``' files), ``<name>/``
+    (``source``'s artifact and config.json; name: the run's folder name) and ``bundle.json`` (each
+    file's bytes and sha256). Returns bundle.json's content."""
+    from stablemimic_jax.runs.artifact import find_artifact, read_manifest
+    whls = sorted(wheels.glob("*.whl")) if wheels.is_dir() else []
+    if not whls:
+        raise ChunkError(f"{wheels}: no wheels (*.whl) to pack")
+    csvs = sorted(clips.glob("*.csv")) if clips.is_dir() else []
+    if not csvs:
+        raise ChunkError(f"{clips}: no clips (*.csv) to pack (--clips, or set STABLEMIMIC_LAFAN_DIR)")
+    art = find_artifact(source) if source.exists() else None
+    if art is None:
+        raise ChunkError(f"{source}: no resume artifact (artifact/manifest.json) to pack")
+    _, manifest = read_manifest(art)  # every part's size and sha256
+    _check_not_tracked(dest)
+    named = source.resolve()
+    name = (named.parent if named.name == "artifact" else named).name
+    tmp = dest.parent / f".{dest.name}.pack-tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "site").mkdir(parents=True)
+    subprocess.run([python, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--no-compile",
+                    "--target", str(tmp / "site"), *map(str, whls)], check=True)
+    for rel in SITE_STRIP:
+        shutil.rmtree(tmp / "site" / rel, ignore_errors=True)
+    for cache in sorted((tmp / "site").rglob("__pycache__"), reverse=True):
+        shutil.rmtree(cache, ignore_errors=True)
+    with tarfile.open(tmp / "site.tar.xz", "w:xz", preset=6) as t:
+        t.add(tmp / "site", arcname="site")
+    shutil.rmtree(tmp / "site")
+    with tarfile.open(tmp / "clips.tar.xz", "w:xz", preset=6) as t:
+        for f in sorted(p for p in clips.iterdir() if p.is_file()):
+            t.add(f, arcname=f"clips/{f.name}")
+    shutil.copytree(art, tmp / name / "artifact")
+    folder = art.parent if art.name == "artifact" else None
+    if folder is not None and (folder / "config.json").is_file():
+        shutil.copy2(folder / "config.json", tmp / name / "config.json")
+    files = sorted(p for p in tmp.rglob("*") if p.is_file())
+    info = {"run": name, "iteration": int(manifest["iteration"]), "source": str(named), "clips": str(clips.resolve()),
+            "wheels": [w.name for w in whls], "created": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "files": {str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in files}}
+    total = sum(f["bytes"] for f in info["files"].values())
+    if total > CALL_LIMIT_BYTES:
+        shutil.rmtree(tmp)
+        raise ChunkError(f"bundle {total / 2**20:.1f} MiB: over the {CALL_LIMIT_BYTES >> 20} MiB one device call "
+                         f"carries")
+    (tmp / BUNDLE_FILE).write_text(json.dumps(info, indent=2))
+    if dest.exists():
+        shutil.rmtree(dest)
+    tmp.rename(dest)
+    for rel, f in info["files"].items():
+        print(f"  {rel:<40s} {f['bytes'] / 2**20:7.2f} MiB", flush=True)
+    tree = _tree_bytes()
+    print(f"bundle {dest}: {total / 2**20:.1f} MiB (run {name} at iteration {info['iteration']})"
+          + (f"; with the tree as it stands ({tree / 2**20:.1f} MiB) a call carries "
+             f"{(total + tree) / 2**20:.1f} of its {CALL_LIMIT_BYTES >> 20} MiB" if tree is not None else ""),
+          flush=True)
+    return info
+
+
+def unpack_bundle(bundle: Path, home: Path) -> dict[str, Path]:
+    """Check a bundle's files against its bundle.json, unpack its site and clips under
+    ``<home>/bundle-<tag>`` (once per bundle) and return the site, clips and run paths."""
+    try:
+        info = json.loads((bundle / BUNDLE_FILE).read_text())
+        files, run = info["files"], info["run"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ChunkError(f"{bundle / BUNDLE_FILE}: not a readable bundle ({e}); make one with `chunk pack`") from e
+    for rel, f in files.items():
+        p = bundle / rel
+        if not p.is_file() or p.stat().st_size != f["bytes"] or _sha256(p) != f["sha256"]:
+            raise ChunkError(f"{p}: missing or not the file {BUNDLE_FILE} lists (size or sha256 differs)")
+    tag = hashlib.sha256((bundle / BUNDLE_FILE).read_bytes()).hexdigest()[:12]
+    dest = home / f"bundle-{tag}"
+    if not (dest / ".unpacked").is_file():
+        shutil.rmtree(dest, ignore_errors=True)
+        dest.mkdir(parents=True)
+        for name in ("site.tar.xz", "clips.tar.xz"):
+            with tarfile.open(bundle / name) as t:
+                t.extractall(dest, filter="data")
+        (dest / ".unpacked").write_text(json.dumps({"bundle": str(bundle.resolve()), "time": time.time()}))
+    print(f"bundle {bundle}: site and clips in {dest}; run {bundle / run}", flush=True)
+    return {"site": dest / "site", "clips": dest / "clips", "run": bundle / run}
+
+
 # ====================================================================== CLI
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -421,26 +574,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     s.add_argument("--artifact-minutes", type=float, default=2.0, help="resume artifact every N minutes")
     s.add_argument("--wheels", type=Path, default=REPO / ".whl", help="folder of wheels for a machine without index")
     s.add_argument("--source", type=Path, help="continue this run / artifact instead of the newest found")
+    s.add_argument("--bundle", type=Path, help="a `pack` folder: its packages, clips and (without --source or "
+                                               "train args) its run")
     p = sub.add_parser("poll", help="wait while the chunk runs, then print its state")
     p.add_argument("seconds", type=float)
     c = sub.add_parser("collect", help="copy the newest artifact, metrics, config and log tail into DIR")
     c.add_argument("dest", type=Path)
     c.add_argument("--log-lines", type=int, default=400)
+    k = sub.add_parser("pack", help="one bundle of wheels, clips and a run: a stretch in one device call")
+    k.add_argument("dest", type=Path)
+    k.add_argument("--source", type=Path, required=True, help="the run (or artifact) the stretch continues")
+    k.add_argument("--wheels", type=Path, default=REPO / ".whl")
+    k.add_argument("--clips", type=Path, default=None, help="the clips folder (default: paths.lafan_dir())")
     args = ap.parse_args(argv)
     home = args.home or default_home()
     try:
         if args.verb == "start":
             if args.minutes <= 0 or args.artifact_minutes < 0:
                 raise ChunkError("--minutes must be > 0 and --artifact-minutes >= 0")
-            start(home, args.minutes, args.artifact_minutes, train_args, args.wheels, args.source)
+            start(home, args.minutes, args.artifact_minutes, train_args, args.wheels, args.source, bundle=args.bundle)
             return 0
         if train_args:
             raise ChunkError("train arguments after -- belong to `start`")
         if args.verb == "poll":
             return poll(home, args.seconds)
+        if args.verb == "pack":
+            from stablemimic_jax.paths import lafan_dir
+            pack(args.dest, args.source, args.wheels, args.clips or lafan_dir())
+            return 0
         collect(home, args.dest, args.log_lines)
         return 0
-    except (ChunkError, OSError, ValueError, subprocess.CalledProcessError) as e:
+    except (ChunkError, OSError, ValueError, tarfile.TarError, subprocess.CalledProcessError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
 

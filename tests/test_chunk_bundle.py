@@ -1,0 +1,138 @@
+"""experiments/chunk.py pack / start --bundle: one device call's worth of wheels, clips and run.
+
+A hand-made wheel and a hand-written artifact keep this free of JAX programs: what is tested is the
+bundle (what goes in, what is stripped, the checks on the way out), not training."""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import chunk
+from stablemimic_jax.runs import artifact as A
+from stablemimic_jax.runs import checkpoint as C
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _wheel(dest: Path) -> Path:
+    """tinypkg 1.0: tinypkg/__init__.py (VALUE = 42) and tinypkg/test_data/big.bin (to be stripped)."""
+    files = {"tinypkg/__init__.py": b"VALUE = 42\n", "tinypkg/test_data/big.bin": os.urandom(4096),
+             "tinypkg-1.0.dist-info/METADATA": b"Metadata-Version: 2.1\nName: tinypkg\nVersion: 1.0\n",
+             "tinypkg-1.0.dist-info/WHEEL": b"Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\n"
+                                            b"Tag: py3-none-any\n"}
+    record = [f"{n},sha256={base64.urlsafe_b64encode(hashlib.sha256(b).digest()).rstrip(b'=').decode()},{len(b)}"
+              for n, b in files.items()] + ["tinypkg-1.0.dist-info/RECORD,,"]
+    files["tinypkg-1.0.dist-info/RECORD"] = ("\n".join(record) + "\n").encode()
+    dest.mkdir(parents=True, exist_ok=True)
+    whl = dest / "tinypkg-1.0-py3-none-any.whl"
+    with zipfile.ZipFile(whl, "w") as z:
+        for n, b in files.items():
+            z.writestr(n, b)
+    return whl
+
+
+def _run(dest: Path, iteration: int = 5) -> Path:
+    """A run folder with a (hand-written) version-current artifact and a config.json."""
+    art = dest / "artifact"
+    art.mkdir(parents=True)
+    with open(art / "part_000.npz", "wb") as f:
+        np.savez(f, a00000_0=np.arange(10, dtype=np.float32))
+    part = art / "part_000.npz"
+    man = dict(format=A.ARTIFACT_FORMAT, version=A.ARTIFACT_VERSION, iteration=iteration, env_steps=0, config={},
+               leaves=[], parts=[dict(file=part.name, bytes=part.stat().st_size,
+                                      sha256=hashlib.sha256(part.read_bytes()).hexdigest())])
+    (art / A.MANIFEST).write_text(json.dumps(man))
+    (dest / "config.json").write_text("{}")
+    return dest
+
+
+@pytest.fixture
+def parts(tmp_path):
+    clips = tmp_path / "clips_src"
+    clips.mkdir()
+    for name in ("dance1_subject1.csv", "fallAndGetUp1_subject1.csv"):
+        (clips / name).write_text("0,1,2\n3,4,5\n" * 50)
+    (clips / "README.md").write_text("clips\n")
+    return _wheel(tmp_path / "wheels").parent, clips, _run(tmp_path / "policies" / "wm_tiny")
+
+
+def test_pack_unpack_round_trip(parts, tmp_path, monkeypatch):
+    wheels, clips, run = parts
+    monkeypatch.setattr(chunk, "SITE_STRIP", ("tinypkg/test_data",))
+    info = chunk.pack(tmp_path / "b", run, wheels, clips)
+    b = tmp_path / "b"
+    assert info["run"] == "wm_tiny" and info["iteration"] == 5
+    assert set(info["files"]) == {"site.tar.xz", "clips.tar.xz", "wm_tiny/config.json",
+                                  "wm_tiny/artifact/manifest.json", "wm_tiny/artifact/part_000.npz"}
+    assert json.loads((b / "bundle.json").read_text())["files"] == info["files"]
+    # the bundled run is a resume source at the run's iteration
+    assert C.resume_source(b / "wm_tiny").iteration == 5
+
+    home = tmp_path / "home"
+    got = chunk.unpack_bundle(b, home)
+    assert got["run"] == b / "wm_tiny"
+    assert (got["site"] / "tinypkg" / "__init__.py").is_file()
+    assert not (got["site"] / "tinypkg" / "test_data").exists()  # stripped
+    assert not list(got["site"].rglob("__pycache__"))
+    for f in clips.iterdir():
+        assert (got["clips"] / f.name).read_bytes() == f.read_bytes()
+    # unpacked once per bundle: a second start on the machine finds it in place
+    marker = next(home.glob("bundle-*/.unpacked"))
+    mtime = marker.stat().st_mtime_ns
+    chunk.unpack_bundle(b, home)
+    assert marker.stat().st_mtime_ns == mtime
+
+    # the train's environment imports from the bundle's site; the package probe sees it only through it
+    env = chunk.train_env(REPO, [got["site"]], {"STABLEMIMIC_LAFAN_DIR": str(got["clips"])})
+    r = subprocess.run([sys.executable, "-c", "import os, tinypkg; print(tinypkg.VALUE, os.environ['STABLEMIMIC_LAFAN_DIR'])"],
+                       env=env, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.split() == ["42", str(got["clips"])], r.stderr
+    monkeypatch.setattr(chunk, "NEEDED_MODULES", ("tinypkg",))
+    assert chunk.ensure_packages(None, sys.executable, [got["site"]]) == []
+    with pytest.raises(chunk.ChunkError, match="missing module.*tinypkg"):
+        chunk.ensure_packages(None, sys.executable)
+
+
+def test_bundle_checks(parts, tmp_path, monkeypatch, capsys):
+    wheels, clips, run = parts
+    b = tmp_path / "b"
+    chunk.pack(b, run, wheels, clips)
+    # a file that is not what bundle.json lists: named, nothing unpacked
+    data = bytearray((b / "clips.tar.xz").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (b / "clips.tar.xz").write_bytes(bytes(data))
+    with pytest.raises(chunk.ChunkError, match=r"clips\.tar\.xz: missing or not the file bundle\.json lists"):
+        chunk.unpack_bundle(b, tmp_path / "home")
+    assert not (tmp_path / "home").exists()
+    with pytest.raises(chunk.ChunkError, match="not a readable bundle"):
+        chunk.unpack_bundle(tmp_path, tmp_path / "home")
+    # over what one device call carries: refused, no bundle left behind
+    monkeypatch.setattr(chunk, "CALL_LIMIT_BYTES", 1000)
+    with pytest.raises(chunk.ChunkError, match="over the 0 MiB one device call carries"):
+        chunk.pack(tmp_path / "big", run, wheels, clips)
+    assert not (tmp_path / "big").exists() and not list(tmp_path.glob(".big*"))
+    monkeypatch.undo()
+    # inputs that are not there
+    with pytest.raises(chunk.ChunkError, match="no wheels"):
+        chunk.pack(tmp_path / "c", run, tmp_path / "nowheels", clips)
+    with pytest.raises(chunk.ChunkError, match="no clips"):
+        chunk.pack(tmp_path / "c", run, wheels, tmp_path)
+    with pytest.raises(chunk.ChunkError, match="no resume artifact"):
+        chunk.pack(tmp_path / "c", clips, wheels, clips)
+    # inside the repo, a bundle (it holds the clips) must be git-ignored: one error line, nothing written
+    dest = REPO / "src" / "not_ignored_bundle"
+    rc = chunk.main(["pack", str(dest), "--source", str(run), "--wheels", str(wheels), "--clips", str(clips)])
+    err = capsys.readouterr().err
+    if chunk._git("rev-parse", "--git-dir") is not None:
+        assert rc == 2 and err.startswith("error: ") and "not a git-ignored path" in err and err.count("\n") == 1
+        assert not dest.exists() and not list(dest.parent.glob(f".{dest.name}*"))
