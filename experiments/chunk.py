@@ -444,11 +444,8 @@ SITE_STRIP = ("mujoco/mjx/test_data", "mujoco/doc")  # 16 MB of test models and 
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    from stablemimic_jax.runs.artifact import sha256_file
+    return sha256_file(path)
 
 
 def _check_not_tracked(dest: Path) -> None:

@@ -400,7 +400,7 @@ def test_artifact_parts_manifest_and_atomic_swap(tmp_path, monkeypatch):
     assert len(manifest["parts"]) >= 3
     for pm in manifest["parts"]:
         assert (art / pm["file"]).stat().st_size == pm["bytes"] <= limit
-        assert A._sha256(art / pm["file"]) == pm["sha256"]
+        assert A.sha256_file(art / pm["file"]) == pm["sha256"]
     rec = {r["path"]: r for r in manifest["leaves"]}
     assert not any(p.startswith(".env_state") for p in rec)
     assert len(rec[".params['a']"]["chunks"]) >= 3 and rec[".params['a']"]["shape"] == [300_000]

@@ -88,7 +88,7 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -184,7 +184,7 @@ def save_artifact(run_dir: str | os.PathLike, ts, cfg, part_limit: int | None = 
             size = (tmp / name).stat().st_size
             if size > part_limit:
                 raise RuntimeError(f"artifact: {name} is {size} bytes, over the {part_limit}-byte part limit")
-            part_meta.append(dict(file=name, bytes=size, sha256=_sha256(tmp / name)))
+            part_meta.append(dict(file=name, bytes=size, sha256=sha256_file(tmp / name)))
         manifest = dict(
             format=ARTIFACT_FORMAT, version=ARTIFACT_VERSION,
             iteration=int(jax.device_get(ts.iteration)), env_steps=env_steps_of(ts), time=time.time(),
@@ -243,7 +243,7 @@ def read_artifact(path: str | os.PathLike, only: tuple[str, ...] | None = None) 
         if f.stat().st_size != pm["bytes"]:
             raise CheckpointError(f"{f}: {f.stat().st_size} bytes, the manifest says {pm['bytes']} "
                                   "(truncated or replaced)")
-        if _sha256(f) != pm["sha256"]:
+        if sha256_file(f) != pm["sha256"]:
             raise CheckpointError(f"{f}: sha256 differs from the manifest (damaged file)")
     loaded: dict[int, Any] = {}
     out = {}
