@@ -1,0 +1,64 @@
+"""Runs of one stretch side by side: medians of the main signals by fifth of the common iterations.
+
+    python docs/gpu_h100_stage2_ab/by_fifth.py docs/gpu_h100_stage2_ab/cpu_B64_metrics.csv.gz \
+        docs/gpu_h100_stage2_ab/cpu_lr3e-4_metrics.csv.gz [--from 1943]
+
+Each run's rows after --from (the resumed artifact's last iteration) are cut to the length of the
+shortest run, split into five equal parts; each cell is the median of that part (the counts
+`term/*` are sums). The last lines: the largest actor-gradient norm over its median, the rows with
+a real reward per step below 0 after the first 300, and the longest mean tracking episode.
+"""
+
+import argparse
+import csv
+import gzip
+import math
+import statistics as st
+
+MEDIANS = ("rollout/reward", "episode/length_tracking", "wm/update_norm_actor", "wm/ema_gap_actor",
+           "wm/grad_norm_actor", "wm/imagined_return", "loss/model", "wm/model_loss_command",
+           "wm/model_loss_recovery", "gate/motion_weight_recovery", "gate/motion_weight_target_recovery", "loss/gate_ce")
+SUMS = ("term/recovery_success_down", "term/recovery_timeout_down")
+
+
+def load(path, split):
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt", newline="") as f:
+        return [r for r in csv.DictReader(f) if int(float(r["iteration"])) > split]
+
+
+def col(rows, key):
+    return [float(r[key]) if r.get(key) not in (None, "") else math.nan for r in rows]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("metrics", nargs="+")
+    ap.add_argument("--from", dest="split", type=int, default=1943)
+    a = ap.parse_args()
+    runs = {p.split("/")[-1].replace("_metrics.csv.gz", "").replace(".csv", ""): load(p, a.split) for p in a.metrics}
+    n = min(len(r) for r in runs.values())
+    if n < 5:
+        raise SystemExit(f"error: {min(runs, key=lambda k: len(runs[k]))}: {n} rows after iteration {a.split}, need 5")
+    print(f"{n} common iterations after {a.split}, medians (sums for term/*) by fifth")
+    edges = [round(n * k / 5) for k in range(6)]
+    for key in MEDIANS + SUMS:
+        print(f"\n{key}")
+        for name, rows in runs.items():
+            v = col(rows[:n], key)
+            cells = []
+            for lo, hi in zip(edges, edges[1:]):
+                part = [x for x in v[lo:hi] if math.isfinite(x)]
+                cells.append(float("nan") if not part else (sum(part) if key in SUMS else st.median(part)))
+            print(f"  {name:>14s} " + " ".join(f"{c:9.4g}" for c in cells))
+    print()
+    for name, rows in runs.items():
+        g = [x for x in col(rows[:n], "wm/grad_norm_actor") if math.isfinite(x)]
+        rw = col(rows[:n], "rollout/reward")
+        ln = [x for x in col(rows[:n], "episode/length_tracking") if math.isfinite(x)]
+        print(f"{name:>14s}: max grad/median {max(g) / st.median(g):6.1f}, reward<0 rows after 300: "
+              f"{sum(1 for x in rw[300:] if x < 0)}, longest tracking episode {max(ln):.0f} steps")
+
+
+if __name__ == "__main__":
+    main()
