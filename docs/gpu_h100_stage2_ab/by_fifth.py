@@ -11,9 +11,13 @@ a real reward per step below 0 after the first 300, and the longest mean trackin
 
 import argparse
 import csv
-import gzip
 import math
 import statistics as st
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repo root: experiments/
+from experiments.ablation_table import read_rows  # noqa: E402
 
 MEDIANS = ("rollout/reward", "episode/length_tracking", "wm/update_norm_actor", "wm/ema_gap_actor",
            "wm/grad_norm_actor", "wm/imagined_return", "loss/model", "wm/model_loss_command",
@@ -21,10 +25,9 @@ MEDIANS = ("rollout/reward", "episode/length_tracking", "wm/update_norm_actor", 
 SUMS = ("term/recovery_success_down", "term/recovery_timeout_down")
 
 
-def load(path, split):
-    opener = gzip.open if path.endswith(".gz") else open
-    with opener(path, "rt", newline="") as f:
-        return [r for r in csv.DictReader(f) if int(float(r["iteration"])) > split]
+def load(path: Path, split: int) -> list[dict]:
+    """The rows after iteration ``split`` (`read_rows`: a run folder, a .csv or a .csv.gz)."""
+    return [r for r in read_rows(path) if int(float(r["iteration"])) > split]
 
 
 def col(rows, key):
@@ -33,10 +36,14 @@ def col(rows, key):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("metrics", nargs="+")
+    ap.add_argument("metrics", nargs="+", type=Path, help="metrics CSVs (.csv / .csv.gz) or run folders")
     ap.add_argument("--from", dest="split", type=int, default=1943)
     a = ap.parse_args()
-    runs = {p.split("/")[-1].replace("_metrics.csv.gz", "").replace(".csv", ""): load(p, a.split) for p in a.metrics}
+    try:
+        runs = {p.name.removesuffix(".gz").removesuffix(".csv").removesuffix("_metrics"): load(p, a.split)
+                for p in a.metrics}
+    except (OSError, ValueError, EOFError, csv.Error) as e:  # read_rows' messages name the file
+        raise SystemExit(f"error: {e}")
     n = min(len(r) for r in runs.values())
     if n < 5:
         raise SystemExit(f"error: {min(runs, key=lambda k: len(runs[k]))}: {n} rows after iteration {a.split}, need 5")
