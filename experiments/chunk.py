@@ -250,14 +250,13 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
     job = _read_job(home, missing_ok=True)
     if job and _alive(home, job):
         raise ChunkError(f"a chunk is already running (pid {job['pid']}, log {job['log']}); poll it or wait")
-    extra_env: dict[str, str] = {}
     site: list[Path] = []
     if bundle is not None:
         b = unpack_bundle(bundle, home)
         site = [b["site"]]
         sys.path.insert(0, str(b["site"]))  # this process reads artifacts too (mujoco-free, but the same packages)
-        extra_env["STABLEMIMIC_LAFAN_DIR"] = str(b["clips"])
-        os.environ["STABLEMIMIC_LAFAN_DIR"] = str(b["clips"])  # default_train_args' fresh-run branch reads it
+        # default_train_args' fresh-run branch reads it here, and the train inherits it
+        os.environ["STABLEMIMIC_LAFAN_DIR"] = str(b["clips"])
         if source is None:
             source = b["run"]
     ensure_packages(wheels, python, site)
@@ -271,7 +270,7 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
     log = home / "train_log.txt"
     rc_file = home / "job.rc"
     rc_file.unlink(missing_ok=True)
-    env = train_env(code, site, extra_env)
+    env = train_env(code, site)
     shell = f'{" ".join(_q(c) for c in cmd)}; echo $? > {_q(str(rc_file))}'
     with open(log, "ab") as f:
         f.write(f"\n=== chunk start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(cmd)}\n".encode())
@@ -288,10 +287,10 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
     return job
 
 
-def train_env(code: Path, site: Sequence[Path] = (), extra: dict[str, str] | None = None) -> dict[str, str]:
+def train_env(code: Path, site: Sequence[Path] = ()) -> dict[str, str]:
     """The chunk's ``train`` environment: the frozen code, then a bundle's site, on PYTHONPATH."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code / "src"), str(code), *map(str, site)]),
-               PYTHONUNBUFFERED="1", **(extra or {}))
+               PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "disable")
     return env
 

@@ -93,7 +93,8 @@ def test_pack_unpack_round_trip(parts, tmp_path, monkeypatch):
     assert marker.stat().st_mtime_ns == mtime
 
     # the train's environment imports from the bundle's site; the package probe sees it only through it
-    env = chunk.train_env(REPO, [got["site"]], {"STABLEMIMIC_LAFAN_DIR": str(got["clips"])})
+    monkeypatch.setenv("STABLEMIMIC_LAFAN_DIR", str(got["clips"]))  # as start sets it
+    env = chunk.train_env(REPO, [got["site"]])
     r = subprocess.run([sys.executable, "-c", "import os, tinypkg; print(tinypkg.VALUE, os.environ['STABLEMIMIC_LAFAN_DIR'])"],
                        env=env, capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.split() == ["42", str(got["clips"])], r.stderr
