@@ -2,7 +2,8 @@
 
     python -m experiments.chunk start [--minutes M] [--artifact-minutes N] [--home DIR] [--wheels DIR]
                                       [--source PATH] [--bundle DIR] [-- TRAIN ARGS...]
-    python -m experiments.chunk poll SECONDS [--home DIR]
+    python -m experiments.chunk poll SECONDS [--snapshots] [--home DIR]
+    python -m experiments.chunk snapshots DIR [--max-mb 60] [--actor ema|online|both] [--home DIR]
     python -m experiments.chunk collect DIR [--home DIR] [--log-lines N]
     python -m experiments.chunk pack DIR --source RUN [--wheels DIR] [--clips DIR]
 
@@ -21,7 +22,13 @@
      run on the 14 LAFAN1 clips (``paths.lafan_dir()``).
 ``poll SECONDS`` waits while the job runs (at most SECONDS), then prints its state, the last
 progress line, GPU utilisation and memory (``nvidia-smi``) and the iteration and age of the newest
-artifact. Exit status 0 while it runs or after it finished well, else the job's status.
+artifact. Exit status 0 while it runs or after it finished well, else the job's status. With
+``--snapshots`` it also exports each new artifact's EMA and online actors to
+``<home>/snapshots/it<N>_<actor>/`` (``policy.onnx`` + ``policy.json``, 5 MB each: an ``evaluate
+--policy`` folder) while it waits, on the CPU, so a stretch keeps every 2 minutes' policy and not
+only its last artifact.
+``snapshots DIR`` puts the snapshot folders that fit one return (60 MiB; evenly spaced iterations
+when not all do) into one ``DIR/snapshots.tar``.
 ``collect DIR`` copies what must outlast the machine into DIR: ``artifact/`` (parts + manifest),
 ``metrics.csv``, ``config.json``, ``train_log_tail.txt`` and ``chunk.json`` (date, GPU, minutes,
 iterations from -> to; the row ``publish_policy`` adds to the policy's chunk table): at most 8
@@ -58,6 +65,7 @@ FROZEN_ITEMS = ("pyproject.toml", "src", "experiments", "robots", "motions")
 NEEDED_MODULES = ("jax", "mujoco", "mujoco.mjx", "brax", "flax", "optax", "orbax.checkpoint", "tensorboardX",
                   "trimesh")
 MAX_FILES, MAX_FILE_BYTES = 8, 16 * 2**20
+CALL_BYTES_FOR_SNAPSHOTS = 60 * 2**20  # a return brings at most 64 MiB
 
 
 class ChunkError(RuntimeError):
@@ -280,7 +288,7 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
     start_it = _iteration_of(Path(args[args.index("--resume") + 1])) if "--resume" in args else 0
     job = {"pid": proc.pid, "log": str(log), "rc_file": str(rc_file), "code": str(code), "cmd": cmd,
            "run_dir": str(out_dir) if out_dir else None, "started": time.time(), "minutes": minutes,
-           "start_iteration": max(start_it, 0), "device": _gpu_name()}
+           "start_iteration": max(start_it, 0), "device": _gpu_name(), "site": [str(x) for x in site]}
     (home / "job.json").write_text(json.dumps(job, indent=2))
     print(f"started chunk: pid {proc.pid}, code {code.name}, run {out_dir}, log {log}", flush=True)
     print("  " + " ".join(cmd), flush=True)
@@ -366,14 +374,20 @@ def _newest_artifact(job: dict) -> tuple[int, float] | None:
     return int(man["iteration"]), time.time() - (art / "manifest.json").stat().st_mtime
 
 
-def poll(home: Path, seconds: float, stream=None) -> int:
+def poll(home: Path, seconds: float, stream=None, snapshots: bool = False) -> int:
+    """``snapshots``: while waiting, export each new artifact's actors (``snapshot``); the last
+    one also after the job ends, so the final artifact has its snapshot too."""
     stream = stream or sys.stdout
     job = _read_job(home)
     t_end = time.time() + seconds
     while _alive(home, job) and time.time() < t_end:
+        if snapshots and t_end - time.time() > SNAPSHOT_SECONDS:
+            snapshot(home, job, stream=stream)
         time.sleep(min(5.0, max(0.0, t_end - time.time())))
     rc = _rc(job)
     running = _alive(home, job)
+    if snapshots and not running:
+        snapshot(home, job, stream=stream)
     lines = _last_lines(Path(job["log"]), 400)
     progress = [ln for ln in lines if ln.startswith("it ")]
     state = "running" if running else (f"finished (exit {rc})" if rc is not None else "gone (no exit status)")
@@ -429,6 +443,117 @@ def collect(home: Path, dest: Path, log_lines: int = 400) -> list[Path]:
     print(f"collected {len(out)} files into {dest} (iteration {chunk['iteration_to']}): "
           + ", ".join(str(p.relative_to(dest)) for p in out), flush=True)
     return out
+
+
+# ====================================================================== snapshots
+# The best policy of a stretch need not be its last: the seventh stretch's lr-3e-4 arm was at its
+# best in plain MuJoCo 229 iterations in (6 of 8 clips at 31-42 mm) and had collapsed by its end,
+# and only the artifact collected by chance at that moment kept it. Every artifact overwrites the
+# one before, so `poll --snapshots` exports each new artifact's actors to ONNX as it comes (a few
+# MB each, where an artifact is 39 MB), and `snapshots DIR` brings them back in one file, to be
+# evaluated here in plain MuJoCo and the best one kept.
+SNAPSHOT_DIR = "snapshots"
+SNAPSHOT_SECONDS = 60.0  # poll starts no export with less than this left of its wait
+SNAPSHOT_ACTORS = ("ema", "online")
+
+
+def snapshot(home: Path, job: dict, actors: Sequence[str] = SNAPSHOT_ACTORS, python: str = sys.executable,
+             stream=None) -> list[Path]:
+    """Export the newest artifact's ``actors`` to ``<home>/snapshots/it<N>_<actor>/policy.onnx`` (+
+    ``policy.json``: an ``evaluate --policy`` folder), once per iteration. The artifact is copied
+    and checked first (``read_manifest``: every part's size and sha256), so one that the train swaps
+    out meanwhile is skipped, not mixed; the export runs in a subprocess on the CPU
+    (``JAX_PLATFORMS=cpu``: the GPU stays the train's) with the train's own code and packages. A
+    failed export is reported and tried again at the next call; returns the folders made."""
+    from stablemimic_jax.runs.artifact import find_artifact, read_manifest
+    stream = stream or sys.stdout
+    art = find_artifact(Path(job["run_dir"])) if job.get("run_dir") else None
+    if art is None:
+        return []
+    try:
+        it = int(json.loads((art / "manifest.json").read_text())["iteration"])
+    except (OSError, ValueError, KeyError):
+        return []
+    root = home / SNAPSHOT_DIR
+    todo = [a for a in actors if not (root / f"it{it:06d}_{a}" / "policy.onnx").is_file()]
+    if not todo:
+        return []
+    tmp = root / f".copy-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        shutil.copytree(art, tmp / "artifact")
+        _, man = read_manifest(tmp / "artifact")
+    except (OSError, ValueError) as e:  # swapped out while copied: the next call sees the new one
+        shutil.rmtree(tmp, ignore_errors=True)
+        print(f"  snapshot: artifact of iteration {it} changed while copied ({' '.join(str(e).split())[:160]}); "
+              "next time", file=stream, flush=True)
+        return []
+    it = int(man["iteration"])
+    code = Path(job["code"])
+    env = dict(train_env(code, [Path(x) for x in job.get("site", [])]), JAX_PLATFORMS="cpu")
+    made = []
+    for actor in todo:
+        dest = root / f"it{it:06d}_{actor}"
+        if (dest / "policy.onnx").is_file():
+            continue
+        part = root / f".{dest.name}.tmp"
+        shutil.rmtree(part, ignore_errors=True)
+        r = subprocess.run([python, "-m", "experiments.export", str(tmp / "artifact"), "--actor", actor,
+                            "--out", str(part / "policy.onnx")], cwd=code, env=env, capture_output=True, text=True)
+        if r.returncode != 0 or not (part / "policy.onnx").is_file():
+            shutil.rmtree(part, ignore_errors=True)
+            why = (r.stderr.strip().splitlines() or ["no output"])[-1]
+            print(f"  snapshot: export of iteration {it} ({actor}) failed: {why[:200]}", file=stream, flush=True)
+            continue
+        part.rename(dest)
+        made.append(dest)
+    shutil.rmtree(tmp, ignore_errors=True)
+    if made:
+        print(f"  snapshot: iteration {it}: " + ", ".join(d.name for d in made), file=stream, flush=True)
+    return made
+
+
+def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPSHOTS,
+                   actors: Sequence[str] = SNAPSHOT_ACTORS) -> tuple[Path, list[str]]:
+    """``<dest>/snapshots.tar`` of the snapshot folders of ``actors`` under ``max_bytes``: all of
+    them when they fit, else evenly spaced iterations, the first and the newest among them (one:
+    the newest).
+    One file, so that a return's 8-file limit does not bind. Returns the tar and the names in it."""
+    root = home / SNAPSHOT_DIR
+    its = sorted({int(d.name[2:8]) for d in root.glob("it??????_*") if d.is_dir()
+                  and d.name.split("_", 1)[1] in actors and (d / "policy.onnx").is_file()})
+    if not its:
+        raise ChunkError(f"{root}: no snapshots (poll --snapshots makes them while the chunk runs)")
+
+    def folders(sel):
+        return [d for i in sel for a in actors if (d := root / f"it{i:06d}_{a}").is_dir() and (d / "policy.onnx").is_file()]
+
+    def size(sel):
+        return sum(f.stat().st_size for d in folders(sel) for f in d.iterdir() if f.is_file())
+
+    k = len(its)
+    pick = its
+    while k > 0:
+        pick = its if k == len(its) else [its[-1]] if k == 1 else \
+            sorted({its[round(j * (len(its) - 1) / (k - 1))] for j in range(k)})
+        if size(pick) <= max_bytes:
+            break
+        k -= 1
+    if k == 0:
+        raise ChunkError(f"one snapshot is over {max_bytes / 2**20:.1f} MiB; nothing packed")
+    dest.mkdir(parents=True, exist_ok=True)
+    out = dest / "snapshots.tar"
+    tmp = dest / ".snapshots.tar.tmp"
+    names = [d.name for d in folders(pick)]
+    with tarfile.open(tmp, "w") as t:
+        for d in folders(pick):
+            t.add(d, arcname=d.name)
+    tmp.rename(out)
+    left = [f"it{i:06d}" for i in its if i not in pick]
+    print(f"packed {len(names)} snapshot folders into {out} ({out.stat().st_size / 2**20:.1f} MiB): "
+          + ", ".join(names) + (f"; left out (over {max_bytes / 2**20:.1f} MiB): {', '.join(left)}" if left else ""),
+          flush=True)
+    return out, names
 
 
 # ====================================================================== bundle
@@ -574,6 +699,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                "train args) its run")
     p = sub.add_parser("poll", help="wait while the chunk runs, then print its state")
     p.add_argument("seconds", type=float)
+    p.add_argument("--snapshots", action="store_true",
+                   help="export each new artifact's EMA and online actors to <home>/snapshots/ while waiting")
+    n = sub.add_parser("snapshots", help="one snapshots.tar in DIR of the snapshot folders that fit one return")
+    n.add_argument("dest", type=Path)
+    n.add_argument("--max-mb", type=float, default=CALL_BYTES_FOR_SNAPSHOTS / 2**20)
+    n.add_argument("--actor", choices=("ema", "online", "both"), default="both")
     c = sub.add_parser("collect", help="copy the newest artifact, metrics, config and log tail into DIR")
     c.add_argument("dest", type=Path)
     c.add_argument("--log-lines", type=int, default=400)
@@ -593,7 +724,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if train_args:
             raise ChunkError("train arguments after -- belong to `start`")
         if args.verb == "poll":
-            return poll(home, args.seconds)
+            return poll(home, args.seconds, snapshots=args.snapshots)
+        if args.verb == "snapshots":
+            actors = SNAPSHOT_ACTORS if args.actor == "both" else (args.actor,)
+            pack_snapshots(home, args.dest, int(args.max_mb * 2**20), actors)
+            return 0
         if args.verb == "pack":
             from stablemimic_jax.paths import lafan_dir
             pack(args.dest, args.source, args.wheels, args.clips or lafan_dir())

@@ -137,3 +137,32 @@ def test_bundle_checks(parts, tmp_path, monkeypatch, capsys):
     if chunk._git("rev-parse", "--git-dir") is not None:
         assert rc == 2 and err.startswith("error: ") and "not a git-ignored path" in err and err.count("\n") == 1
         assert not dest.exists() and not list(dest.parent.glob(f".{dest.name}*"))
+
+
+def test_pack_snapshots_fits_one_return(tmp_path, capsys):
+    """``chunk snapshots``: every folder when all fit, else evenly spaced iterations with the first
+    and the newest; one actor alone; no snapshots or one too big: one error."""
+    import tarfile
+    home = tmp_path / "home"
+    with pytest.raises(chunk.ChunkError, match="no snapshots"):
+        chunk.pack_snapshots(home, tmp_path / "o")
+    for it in (100, 200, 300, 400, 500):
+        for actor in ("ema", "online"):
+            d = home / "snapshots" / f"it{it:06d}_{actor}"
+            d.mkdir(parents=True)
+            (d / "policy.onnx").write_bytes(b"x" * 1000)
+            (d / "policy.json").write_text("{}")
+    (home / "snapshots" / ".it000600_ema.tmp").mkdir()  # an export in progress is not a snapshot
+    tar, names = chunk.pack_snapshots(home, tmp_path / "all")
+    assert len(names) == 10
+    with tarfile.open(tar) as t:
+        assert sorted({m.name.split("/")[0] for m in t.getmembers()}) == sorted(names)
+    _, names = chunk.pack_snapshots(home, tmp_path / "three", max_bytes=3 * 2 * 1002 + 10)
+    assert names == [f"it000{i}00_{a}" for i in (1, 3, 5) for a in ("ema", "online")]
+    assert "left out" in capsys.readouterr().out
+    _, names = chunk.pack_snapshots(home, tmp_path / "ema", max_bytes=2 * 1002 + 10, actors=("ema",))
+    assert names == ["it000100_ema", "it000500_ema"]
+    with pytest.raises(chunk.ChunkError, match="over"):
+        chunk.pack_snapshots(home, tmp_path / "none", max_bytes=100)
+    assert chunk.main(["--home", str(home), "snapshots", str(tmp_path / "cli"), "--actor", "online"]) == 0
+    assert (tmp_path / "cli" / "snapshots.tar").is_file()

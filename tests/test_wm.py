@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from pathlib import Path
 import optax
 import pytest
 
@@ -313,6 +314,21 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
                 assert np.array_equal(x, y), (src, which)
     assert export.main([str(tmp_path / "a"), "--actor", "online", "--out", str(tmp_path / "o.onnx")]) == 0
     assert (tmp_path / "o.onnx").read_bytes() != (tmp_path / "p.onnx").read_bytes()
+
+    # `chunk poll --snapshots`: the artifact's actors as `evaluate --policy` folders, the same bytes
+    # as the exports above, once per iteration; `chunk snapshots` brings them back in one tar
+    from experiments import chunk
+    repo = Path(__file__).resolve().parents[1]
+    job = {"run_dir": str(tmp_path / "a"), "code": str(repo), "site": []}
+    home = tmp_path / "home"
+    made = chunk.snapshot(home, job, stream=io.StringIO())
+    assert [d.name for d in made] == ["it000004_ema", "it000004_online"]
+    assert (made[0] / "policy.onnx").read_bytes() == (tmp_path / "p.onnx").read_bytes()
+    assert (made[1] / "policy.onnx").read_bytes() == (tmp_path / "o.onnx").read_bytes()
+    assert (made[0] / "policy.json").is_file() and not list((home / "snapshots").glob(".*"))
+    assert chunk.snapshot(home, job, stream=io.StringIO()) == []  # nothing new
+    tar, names = chunk.pack_snapshots(home, tmp_path / "out")
+    assert names == ["it000004_ema", "it000004_online"] and tar.stat().st_size > 2_000_000
 
 
 def test_freeze_motion_holds_the_deployed_motion_expert(wm_tiny):

@@ -34,14 +34,23 @@ def col(rows, key):
     return [float(r[key]) if r.get(key) not in (None, "") else math.nan for r in rows]
 
 
+def label(p: Path) -> str:
+    """``B_metrics.csv.gz`` -> ``B``; a run folder or its ``metrics.csv`` -> the folder's name."""
+    stem = p.name.removesuffix(".gz").removesuffix(".csv").removesuffix("_metrics")
+    return p.parent.name if stem == "metrics" else stem
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("metrics", nargs="+", type=Path, help="metrics CSVs (.csv / .csv.gz) or run folders")
     ap.add_argument("--from", dest="split", type=int, default=1943)
     a = ap.parse_args()
+    names = [label(p) for p in a.metrics]
+    if len(set(names)) < len(names):
+        raise SystemExit(f"error: two runs share the label {max(names, key=names.count)!r} "
+                         "(the file name less .csv/.gz/_metrics, or the folder of a metrics.csv): rename one")
     try:
-        runs = {p.name.removesuffix(".gz").removesuffix(".csv").removesuffix("_metrics"): load(p, a.split)
-                for p in a.metrics}
+        runs = {name: load(p, a.split) for name, p in zip(names, a.metrics)}
     except (OSError, ValueError, EOFError, csv.Error) as e:  # read_rows' messages name the file
         raise SystemExit(f"error: {e}")
     n = min(len(r) for r in runs.values())
