@@ -101,6 +101,18 @@ def config_changes(old: dict, new: dict) -> dict:
     return {k: [a.get(k), v] for k, v in b.items() if k in a and _set_value(a[k]) != _set_value(v)}
 
 
+def _as_resumed(cfg: dict) -> dict:
+    """An earlier chunk's saved config as the resume read it: a field it lacks (added to the code
+    after it was written) gets the code's default, so a later chunk that set it counts it as
+    changed (the seventh stretch's stage 2 set ``wm.bptt_clip_ratio``, which stage 1's config did
+    not have, and its README gave it to stage 1). A config the code cannot read stays as it is."""
+    from stablemimic_jax.config import config_from_dict, config_to_dict
+    try:
+        return dict(config_to_dict(config_from_dict(cfg)), **({"run_id": cfg["run_id"]} if "run_id" in cfg else {}))
+    except (ValueError, TypeError):
+        return cfg
+
+
 def _revert(cfg: dict, changes: dict) -> dict:
     """``cfg`` with each changed field set back to its value before the chunk."""
     cfg = json.loads(json.dumps(cfg))
@@ -206,7 +218,7 @@ def publish(src: Path, out: Path, device: str, gpu_minutes: float | None = None,
         if first > 0 and (out / "metrics.csv").is_file():
             header, rows = merge_curves(_metrics_rows(out / "metrics.csv", first), (header, rows), first)
         chunks = [c for c in old_chunks if c["iteration_to"] <= first] if first > 0 else []
-        old_cfg = (json.loads((out / "config.json").read_text())
+        old_cfg = (_as_resumed(json.loads((out / "config.json").read_text()))
                    if first > 0 and chunks and (out / "config.json").is_file() else None)
         chunk = dict(chunk or {"date": time.strftime("%Y-%m-%d"), "device": device, "iteration_from": first,
                                "wall_minutes": _sum_col(header, [r for r in rows if int(float(r[0])) > first],

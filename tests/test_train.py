@@ -944,6 +944,10 @@ def test_publish_merges_chunks_into_one_curve(tiny, tmp_path):
     assert man["config"]["ppo"]["normalizer_from"] == "all"
     man["config"]["ppo"]["normalizer_from"] = "command"
     (c2 / "artifact" / "manifest.json").write_text(json.dumps(man))
+    # the first stage's config as written before the field existed: the resume gave it the default
+    old = json.loads((pol / "config.json").read_text())
+    del old["ppo"]["normalizer_from"]
+    (pol / "config.json").write_text(json.dumps(old))
     assert publish_policy.main([str(c2), "--out", str(pol)]) == 0
     rows = (pol / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2"]
