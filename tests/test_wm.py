@@ -765,3 +765,42 @@ def test_bptt_clip_bounds_each_trajectorys_cotangent(wm_tiny, monkeypatch):
     jax.eval_shape(lambda a: t.imagine(a, ts.params, ts.model, ts, starts, jax.random.PRNGKey(3))[0], ts.actor)
     assert len(seen) == 1 and seen[0][0] == 4.0, seen  # the scan's body, traced once
     assert seen[0][1] == type(ts.env_state).__name__, seen
+
+
+def test_gate_credit_labels_holds_the_gate_out_of_the_return(wm_tiny):
+    """``wm.gate_credit="labels"``: with the gate losses off, the policy loss gives the gate no
+    gradient at all, while the experts' gradients are those of the default ("return"), which does
+    move the gate; the loss is the same."""
+    import copy
+
+    cfg, tr = wm_tiny
+    ts = tr.init(warmup=False)
+    starts = jax.tree.map(lambda x: x[: cfg.wm.policy_batch], W.compact_state(ts.env_state))
+    key = jax.random.PRNGKey(5)
+    out = {}
+    for mode in ("return", "labels"):
+        t = copy.copy(tr)
+        t.cfg = Cfg.apply_overrides(cfg, ["ppo.gate_ce_coef=0", "ppo.consistency_coef=0", "ppo.alignment_coef=0",
+                                          f"wm.gate_credit={mode}"])
+        t.loss_config = t.cfg.ppo.loss_config()  # the gate losses' coefficients, read at init
+        loss, g = jax.jit(jax.value_and_grad(lambda a: t.imagine(a, ts.params, ts.model, ts, starts, key)[0]))(ts.actor)
+        out[mode] = (float(loss), jax.tree_util.tree_flatten_with_path(g)[0])
+    is_gate = lambda path: "gate" in jax.tree_util.keystr(path)
+    assert any(is_gate(p) for p, _ in out["labels"][1]) and any(not is_gate(p) for p, _ in out["labels"][1])
+    np.testing.assert_allclose(out["labels"][0], out["return"][0], rtol=1e-6)
+    for (p, gl), (_, gr) in zip(out["labels"][1], out["return"][1]):
+        if is_gate(p):
+            assert np.all(np.asarray(gl) == 0.0), jax.tree_util.keystr(p)
+        else:
+            np.testing.assert_allclose(np.asarray(gl), np.asarray(gr), rtol=1e-6, atol=1e-12)
+    assert max(np.abs(np.asarray(gr)).max() for p, gr in out["return"][1] if is_gate(p)) > 0.0
+    with pytest.raises(ValueError, match="wm.gate_credit"):
+        Cfg.validate_config(Cfg.make_config("moe", "smoke", ["learner=wm", "wm.gate_credit=none"]))
+    with pytest.raises(ValueError, match="wm.gate_credit=labels holds"):
+        Cfg.validate_config(Cfg.make_config("mlp", "smoke", ["learner=wm", "wm.gate_credit=labels"]))
+    with pytest.raises(ValueError, match="wm.gate_loss_states=fixed"):
+        Cfg.validate_config(Cfg.make_config("moe", "smoke", ["learner=wm", "wm.gate_credit=labels",
+                                                             "wm.gate_loss_states=imagined"]))
+    d = Cfg.config_to_dict(cfg)
+    del d["wm"]["gate_credit"]
+    assert Cfg.config_from_dict(d).wm.gate_credit == "return"  # a run from before the field

@@ -35,6 +35,7 @@ CHOICES = {
     "learner": ("ppo", "wm"),
     "wm.optimizer": ("adam", "muon"),
     "wm.expert_credit": ("blend", "regime"),
+    "wm.gate_credit": ("return", "labels"),
     "wm.command_starts_from": ("command", "tracking", "tracking_reset"),
     "wm.gate_loss_states": ("fixed", "imagined"),
     "wm.critic_from": ("all", "command"),
@@ -430,6 +431,13 @@ class WMConfig:
     # learning only from command-regime states (and recovered-like ones), the recovery expert only
     # from recovery states; the action, the gate's gradient and the gate losses are unchanged.
     expert_credit: str = "blend"
+    # What trains the MoE gate in the policy step: "return" (default, as PPO's surrogate reaches
+    # the paper's gate) the imagined return's gradient through the blend plus the gate losses;
+    # "labels" the gate losses alone (the privileged regime labels): the gate's parameters get no
+    # gradient from the return (`hold_gate`); the experts' gradients are unchanged. In stage 2 the return pulls the gate to the motion expert on get-up states
+    # (the seventh stretch's lr=3e-4 arm: motion weight 0.85 on recovery-target states in its last
+    # fifth), which scales the recovery expert's share of the action and of its gradient down.
+    gate_credit: str = "return"
     # What the gate losses on the imagined states differentiate (the MoE actor): "fixed" (default)
     # the actor's parameters at the imagined states held fixed, as PPO's gate losses do on its
     # rollout (the gate and the experts learn to label and align there); "imagined": also through
@@ -593,6 +601,12 @@ def validate_config(cfg: TrainConfig) -> None:
         errs.append(f"wm.policy_clip_value must be >= 0 (0: off), got {w.policy_clip_value}")
     if p.freeze == "motion" and cfg.actor != "moe":
         errs.append(f"ppo.freeze=motion holds the MoE actor's motion expert; actor {cfg.actor!r} has none")
+    if cfg.learner == "wm" and w.gate_credit == "labels" and cfg.actor != "moe":
+        errs.append(f"wm.gate_credit=labels holds the MoE gate out of the return; actor {cfg.actor!r} has none "
+                    "(use wm.gate_credit=return)")
+    if cfg.learner == "wm" and w.gate_credit == "labels" and w.gate_loss_states != "fixed":
+        errs.append("wm.gate_credit=labels trains the gate by the gate losses at the imagined states held "
+                    f"fixed; wm.gate_loss_states={w.gate_loss_states!r} reads the held rollout (use wm.gate_loss_states=fixed)")
     if cfg.learner == "wm" and w.expert_credit == "regime" and cfg.actor != "moe":
         errs.append(f"wm.expert_credit=regime routes the MoE experts' gradients; actor {cfg.actor!r} has none "
                     "(use wm.expert_credit=blend)")
@@ -623,6 +637,7 @@ def validate_config(cfg: TrainConfig) -> None:
             errs.append(f"learner=wm runs on one device (devices={cfg.devices})")
     values = {"env.physics_impl": cfg.env.physics_impl, "env.warp_graph_mode": cfg.env.warp_graph_mode,
               "learner": cfg.learner, "wm.optimizer": w.optimizer, "wm.expert_credit": w.expert_credit,
+              "wm.gate_credit": w.gate_credit,
               "wm.command_starts_from": w.command_starts_from, "wm.critic_from": w.critic_from,
               "wm.gate_loss_states": w.gate_loss_states,
               "env.regime.recovery_similarity": cfg.env.regime.recovery_similarity,

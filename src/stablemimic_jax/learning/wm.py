@@ -237,6 +237,15 @@ def credit_by_regime(gate_weights, expert_means, motion):
             + gate_weights[..., N.GATE_RECOVERY:N.GATE_RECOVERY + 1] * mu_r)
 
 
+def hold_gate(actor_params):
+    """The actor's params with the MoE gate's under ``stop_gradient`` (``wm.gate_credit="labels"``):
+    the same actor, but what it drives (the imagined return) trains the experts, not the gate;
+    the gate still weighs and still passes gradient through its inputs."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, x: jax.lax.stop_gradient(x) if any(getattr(k, "key", None) == "gate" for k in path) else x,
+        actor_params)
+
+
 def pick_by_share(command, key, n: int, share: float, other=None):
     """Indices of ``n`` of the candidates (``command``: (m,) bool, the candidate is of the command
     kind), round(share n) command ones first, then the rest from ``other`` ((m,) bool, disjoint;
@@ -594,7 +603,8 @@ class WMTrainer:
         reward) and the soft survival of the successor."""
         cfg, env = self.cfg, self.env
         k_a, k_obs = jax.random.split(key)
-        mean, aux = self._policy_mean(actor_params, ts.normalizer, state.obs)
+        acting = hold_gate(actor_params) if cfg.wm.gate_credit == "labels" else actor_params
+        mean, aux = self._policy_mean(acting, ts.normalizer, state.obs)
         if cfg.wm.expert_credit == "regime" and "expert_means" in aux:
             motion = ((state.regime != RECOVERY) | state.recovered_like).astype(jnp.float32)
             mean = credit_by_regime(aux["gate_weights"], aux["expert_means"], motion)
