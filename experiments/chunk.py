@@ -21,8 +21,9 @@
      under ``../shared/runs/`` whose config the current code reads; with none, a fresh ``moe``
      run on the 14 LAFAN1 clips (``paths.lafan_dir()``).
 ``poll SECONDS`` waits while the job runs (at most SECONDS), then prints its state, the last
-progress line, GPU utilisation and memory (``nvidia-smi``) and the iteration and age of the newest
-artifact. Exit status 0 while it runs or after it finished well, else the job's status. With
+progress line, GPU utilisation and memory (``nvidia-smi``), the iteration and age of the newest
+artifact, and the run's signals from its metrics.csv with a ``warning:`` line for each sign of a
+collapse (``watch``: time to stop an arm and keep its best snapshot). Exit status 0 while it runs or after it finished well, else the job's status. With
 ``--snapshots`` it also exports each new artifact's EMA and online actors to
 ``<home>/snapshots/it<N>_<actor>/`` (``policy.onnx`` + ``policy.json``, 5 MB each: an ``evaluate
 --policy`` folder) while it waits, on the CPU, so a stretch keeps every 2 minutes' policy and not
@@ -374,6 +375,77 @@ def _newest_artifact(job: dict) -> tuple[int, float] | None:
     return int(man["iteration"]), time.time() - (art / "manifest.json").stat().st_mtime
 
 
+# What `watch` reads: (column, short name). The seventh stretch's lr arm gave its collapse away
+# about 600 iterations ahead: its world model's loss on recovery windows rose from 0.5-1.3 to
+# 3.0-4.2 (the warning from iteration 2,393), then the gate's motion weight on get-up states went
+# to 0.85 and the reward below 0 (~3,000). Over B's and the b2 arm's curves it fires with their
+# crashes; over the calm CPU runs (`cpu_b2-0.95`, `cpu_gate-labels`) never.
+WATCH = (("rollout/reward", "reward"), ("episode/length_tracking", "tracking episode"),
+         ("wm/model_loss_recovery", "model loss on recovery windows"),
+         ("gate/motion_weight_target_recovery", "gate motion weight on get-up states"))
+WATCH_MODEL_RATIO = 2.5   # the last window's model loss on recovery windows over its lowest window
+WATCH_GATE = 0.5          # the gate's motion weight on recovery-target states
+
+
+def watch(metrics: Path, window: int = 100) -> list[str]:
+    """The chunk's signals from its ``metrics.csv`` (what this run wrote): medians of its first and
+    last ``window`` rows per `WATCH` column, then a ``warning:`` line for each sign of a collapse
+    (the last window's model loss on recovery windows `WATCH_MODEL_RATIO` x the lowest median of
+    the windows before it, the gate's motion weight on
+    get-up states above `WATCH_GATE`, the reward below 0 in most of the last rows). A row the train
+    is still writing, or a cell that is not a finite number, is left out; no file: no lines."""
+    import csv
+    import math
+    import statistics
+    try:
+        with open(metrics, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if None not in r and None not in r.values()]  # whole rows
+    except (OSError, csv.Error, UnicodeDecodeError):
+        return []
+
+    def values(rs, key):
+        out = []
+        for r in rs:
+            try:
+                v = float(r.get(key) or "nan")
+            except ValueError:
+                continue
+            if math.isfinite(v):
+                out.append(v)
+        return out
+    if len(rows) < 2:
+        return []
+    w = max(1, min(window, len(rows) // 2))
+    first, last = rows[:w], rows[-w:]
+    med = {}
+    cells = []
+    for key, name in WATCH:
+        a, b = values(first, key), values(last, key)
+        if a and b:
+            med[key] = (statistics.median(a), statistics.median(b))
+            cells.append(f"{name} {med[key][0]:.3g} -> {med[key][1]:.3g}")
+    if not cells:
+        return []
+    lines = [f"  watch ({len(rows)} rows; medians of the first and the last {w}): " + ", ".join(cells)]
+    m = med.get("wm/model_loss_recovery")
+    # against its lowest window median before the last window, not the start: a resume refills
+    # the buffer and the model's first windows are high anyway
+    lows = [statistics.median(v) for k in range(0, len(rows) - w, w)
+            if (v := values(rows[k:k + w], "wm/model_loss_recovery"))]
+    if m and lows and min(lows) > 0 and m[1] >= WATCH_MODEL_RATIO * min(lows):
+        lines.append(f"  warning: the model loss on recovery windows is {m[1] / min(lows):.1f}x its lowest "
+                     f"({min(lows):.3g}; in the seventh stretch it came with every crash and ~600 iterations before "
+                     "the lr arm's collapse)")
+    g = med.get("gate/motion_weight_target_recovery")
+    if g and g[1] > WATCH_GATE:
+        lines.append(f"  warning: the gate gives the motion expert {g[1]:.2f} of get-up states (the lr arm's "
+                     "collapse: 0.85)")
+    r = values(last, "rollout/reward")
+    if r and sum(v < 0 for v in r) > len(r) / 2:
+        lines.append(f"  warning: the reward is below 0 in {sum(v < 0 for v in r)} of the last {len(r)} rows")
+    return lines
+
+
 def poll(home: Path, seconds: float, stream=None, snapshots: bool = False) -> int:
     """``snapshots``: while waiting, export each new artifact's actors (``snapshot``); the last
     one also after the job ends, so the final artifact has its snapshot too."""
@@ -400,6 +472,8 @@ def poll(home: Path, seconds: float, stream=None, snapshots: bool = False) -> in
     art = _newest_artifact(job)
     print("  newest artifact: " + (f"iteration {art[0]}, {art[1]:.0f} s old" if art else "none yet"), file=stream,
           flush=True)
+    for line in watch(Path(job["run_dir"]) / "metrics.csv") if job.get("run_dir") else []:
+        print(line, file=stream, flush=True)
     if running or rc == 0:
         return 0
     return rc if rc is not None else 1

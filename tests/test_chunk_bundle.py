@@ -166,3 +166,30 @@ def test_pack_snapshots_fits_one_return(tmp_path, capsys):
         chunk.pack_snapshots(home, tmp_path / "none", max_bytes=100)
     assert chunk.main(["--home", str(home), "snapshots", str(tmp_path / "cli"), "--actor", "online"]) == 0
     assert (tmp_path / "cli" / "snapshots.tar").is_file()
+
+
+def test_watch_warns_of_a_collapse_from_the_runs_curve(tmp_path):
+    """`chunk poll`'s ``watch``: medians of the first and last rows of the run's metrics.csv; a
+    warning for the model loss on recovery windows at 2.5x its start, the gate on the motion
+    expert on get-up states, and a reward mostly below 0; none on a calm curve; a half-written
+    last row and non-numbers are left out; no file gives nothing."""
+    from experiments import chunk
+
+    def write(path, rows):
+        head = "iteration,rollout/reward,episode/length_tracking,wm/model_loss_recovery,gate/motion_weight_target_recovery\n"
+        path.write_text(head + "".join(f"{i},{r},{e},{m},{g}\n" for i, (r, e, m, g) in enumerate(rows, 1)))
+        return path
+
+    # a resume's first rows: the model's loss is high while the buffer refills; that is no warning
+    calm = write(tmp_path / "calm.csv", [(0.05, 300, 4.0, 0.1)] * 100 + [(0.05, 400, 1.2, 0.15)] * 100)
+    lines = chunk.watch(calm)
+    assert len(lines) == 1 and "model loss on recovery windows 4 -> 1.2" in lines[0] and "200 rows" in lines[0], lines
+    bad = write(tmp_path / "bad.csv", [(0.05, 300, 4.0, 0.1)] * 100 + [(0.05, 300, 1.0, 0.1)] * 100
+                + [(-0.3, 20, 3.5, 0.9)] * 100)
+    with open(bad, "a") as f:
+        f.write("201,nan,x,")  # the row the train is writing
+    lines = chunk.watch(bad)
+    warn = [ln for ln in lines if ln.strip().startswith("warning:")]
+    assert len(warn) == 3, lines
+    assert "3.5x" in warn[0] and "0.90" in warn[1] and "100 of the last 100" in warn[2], warn
+    assert chunk.watch(tmp_path / "none.csv") == []
