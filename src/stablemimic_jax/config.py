@@ -434,9 +434,10 @@ class WMConfig:
     # What trains the MoE gate in the policy step: "return" (default, as PPO's surrogate reaches
     # the paper's gate) the imagined return's gradient through the blend plus the gate losses;
     # "labels" the gate losses alone (the privileged regime labels): the gate's parameters get no
-    # gradient from the return (`hold_gate`); the experts' gradients are unchanged. In stage 2 the return pulls the gate to the motion expert on get-up states
-    # (the seventh stretch's lr=3e-4 arm: motion weight 0.85 on recovery-target states in its last
-    # fifth), which scales the recovery expert's share of the action and of its gradient down.
+    # gradient from the return (`hold_gate`); the experts' gradients are unchanged. Made for the
+    # gate's drift to the motion expert on get-up states (the seventh stretch's lr=3e-4 arm: 0.85);
+    # on the CPU it kept the gate on its labels with b2=0.95 and lost it with lr=3e-4 (README, "On
+    # the CPU after the seventh stretch").
     gate_credit: str = "return"
     # What the gate losses on the imagined states differentiate (the MoE actor): "fixed" (default)
     # the actor's parameters at the imagined states held fixed, as PPO's gate losses do on its
