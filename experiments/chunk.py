@@ -391,9 +391,9 @@ def watch(metrics: Path, window: int = 100) -> list[str]:
     """The chunk's signals from its ``metrics.csv`` (what this run wrote): medians of its first and
     last ``window`` rows per `WATCH` column, then a ``warning:`` line for each sign of a collapse
     (the last window's model loss on recovery windows `WATCH_MODEL_RATIO` x the lowest median of
-    the windows before it, the gate's motion weight on
-    get-up states above `WATCH_GATE`, the reward below 0 in most of the last rows). A row the train
-    is still writing, or a cell that is not a finite number, is left out; no file: no lines."""
+    the windows before it, the gate's motion weight on get-up states above `WATCH_GATE`, the reward
+    below 0 in most of the last rows). A row the train is still writing, or a cell that is not a
+    finite number, is left out; no file: no lines."""
     import csv
     import math
     import statistics
@@ -618,9 +618,10 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
     dest.mkdir(parents=True, exist_ok=True)
     out = dest / "snapshots.tar"
     tmp = dest / ".snapshots.tar.tmp"
-    names = [d.name for d in folders(pick)]
+    chosen = folders(pick)
+    names = [d.name for d in chosen]
     with tarfile.open(tmp, "w") as t:
-        for d in folders(pick):
+        for d in chosen:
             t.add(d, arcname=d.name)
     tmp.rename(out)
     left = [f"it{i:06d}" for i in its if i not in pick]

@@ -170,7 +170,7 @@ def test_pack_snapshots_fits_one_return(tmp_path, capsys):
 
 def test_watch_warns_of_a_collapse_from_the_runs_curve(tmp_path):
     """`chunk poll`'s ``watch``: medians of the first and last rows of the run's metrics.csv; a
-    warning for the model loss on recovery windows at 2.5x its start, the gate on the motion
+    warning for the model loss on recovery windows at 2.5x its lowest window, the gate on the motion
     expert on get-up states, and a reward mostly below 0; none on a calm curve; a half-written
     last row and non-numbers are left out; no file gives nothing."""
     from experiments import chunk

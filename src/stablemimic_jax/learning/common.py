@@ -52,11 +52,15 @@ def load_libraries(cfg: TrainConfig, robot: RobotSpec | None = None):
 FROZEN_MODULES = {"none": (), "motion": ("motion_expert", "reference_skip")}
 
 
+def module_mask(params, names):
+    """Python bools shaped like ``params``: True on the leaves under a module named in ``names``."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: any(getattr(k, "key", None) in names for k in path), params)
+
+
 def frozen_mask(actor_params, freeze: str):
     """Python bools shaped like ``actor_params``: True on the leaves ``freeze`` holds."""
-    names = FROZEN_MODULES[freeze]
-    return jax.tree_util.tree_map_with_path(
-        lambda path, _: any(getattr(k, "key", None) in names for k in path), actor_params)
+    return module_mask(actor_params, FROZEN_MODULES[freeze])
 
 
 def without_frozen(grads, mask):

@@ -62,8 +62,8 @@ from stablemimic_jax.envs.sampler import SamplerState, update_from_rollout
 from stablemimic_jax.learning import networks as N
 from stablemimic_jax.learning.losses import gate_losses, masked_mean
 from stablemimic_jax.learning.common import (INFO_KEYS, Compiled, add_env_steps, compile_ahead, frozen_mask,
-                                             hold_frozen, load_libraries, normalizer_metrics, normalizer_weights,
-                                             rollout_metrics, without_frozen)
+                                             hold_frozen, load_libraries, module_mask, normalizer_metrics,
+                                             normalizer_weights, rollout_metrics, without_frozen)
 from stablemimic_jax.learning.state import DIAG_PREFIX, GUARD_METRIC, all_finite, strong_types
 from stablemimic_jax.robots import get_robot
 from stablemimic_jax.robots.spec import RobotSpec
@@ -241,9 +241,8 @@ def hold_gate(actor_params):
     """The actor's params with the MoE gate's under ``stop_gradient`` (``wm.gate_credit="labels"``):
     the same actor, but what it drives (the imagined return) trains the experts, not the gate;
     the gate still weighs and still passes gradient through its inputs."""
-    return jax.tree_util.tree_map_with_path(
-        lambda path, x: jax.lax.stop_gradient(x) if any(getattr(k, "key", None) == "gate" for k in path) else x,
-        actor_params)
+    return jax.tree.map(lambda held, x: jax.lax.stop_gradient(x) if held else x,
+                        module_mask(actor_params, ("gate",)), actor_params)
 
 
 def pick_by_share(command, key, n: int, share: float, other=None):
