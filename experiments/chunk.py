@@ -395,24 +395,17 @@ def watch(metrics: Path, window: int = 100) -> list[str]:
     below 0 in most of the last rows). A row the train is still writing, or a cell that is not a
     finite number, is left out; no file: no lines."""
     import csv
-    import math
     import statistics
+
+    from experiments.ablation_table import points, read_rows
     try:
-        with open(metrics, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if None not in r and None not in r.values()]  # whole rows
-    except (OSError, csv.Error, UnicodeDecodeError):
+        rows = read_rows(metrics)
+    except (OSError, ValueError, csv.Error, UnicodeDecodeError):  # no file yet, or not a metrics CSV
         return []
+    rows = [r for r in rows if None not in r and None not in r.values()]  # whole rows only
 
     def values(rs, key):
-        out = []
-        for r in rs:
-            try:
-                v = float(r.get(key) or "nan")
-            except ValueError:
-                continue
-            if math.isfinite(v):
-                out.append(v)
-        return out
+        return [v for _, v in points(rs, key)]
     if len(rows) < 2:
         return []
     w = max(1, min(window, len(rows) // 2))
