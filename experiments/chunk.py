@@ -3,7 +3,7 @@
     python -m experiments.chunk start [--minutes M] [--artifact-minutes N] [--home DIR] [--wheels DIR]
                                       [--source PATH] [--bundle DIR] [-- TRAIN ARGS...]
     python -m experiments.chunk poll SECONDS [--snapshots] [--home DIR]
-    python -m experiments.chunk snapshots DIR [--max-mb 60] [--actor ema|online|both] [--home DIR]
+    python -m experiments.chunk snapshots DIR [--max-mb 60] [--actor ema|online|both] [--since N] [--home DIR]
     python -m experiments.chunk collect DIR [--home DIR] [--log-lines N]
     python -m experiments.chunk pack DIR --source RUN [--wheels DIR] [--clips DIR]
 
@@ -29,7 +29,8 @@ collapse (``watch``: time to stop an arm and keep its best snapshot). Exit statu
 --policy`` folder) while it waits, on the CPU, so a stretch keeps every 2 minutes' policy and not
 only its last artifact.
 ``snapshots DIR`` puts the snapshot folders that fit one return (60 MiB; evenly spaced iterations
-when not all do) into one ``DIR/snapshots.tar``.
+when not all do) into one ``DIR/snapshots.tar``; ``--since N`` only those after iteration N (what an
+earlier call did not bring back).
 ``collect DIR`` copies what must outlast the machine into DIR: ``artifact/`` (parts + manifest),
 ``metrics.csv``, ``config.json``, ``train_log_tail.txt`` and ``chunk.json`` (date, GPU, minutes,
 iterations from -> to; the row ``publish_policy`` adds to the policy's chunk table): at most 8
@@ -581,16 +582,19 @@ def snapshot(home: Path, job: dict, actors: Sequence[str] = SNAPSHOT_ACTORS, pyt
 
 
 def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPSHOTS,
-                   actors: Sequence[str] = SNAPSHOT_ACTORS) -> tuple[Path, list[str]]:
+                   actors: Sequence[str] = SNAPSHOT_ACTORS, since: int = 0) -> tuple[Path, list[str]]:
     """``<dest>/snapshots.tar`` of the snapshot folders of ``actors`` under ``max_bytes``: all of
     them when they fit, else evenly spaced iterations, the first and the newest among them (one:
-    the newest).
+    the newest). ``since``: only iterations after it (a later call brings back only what an earlier
+    one did not).
     One file, so that a return's 8-file limit does not bind. Returns the tar and the names in it."""
     root = home / SNAPSHOT_DIR
     its = sorted({int(d.name[2:8]) for d in root.glob("it??????_*") if d.is_dir()
                   and d.name.split("_", 1)[1] in actors and (d / "policy.onnx").is_file()})
     if not its:
         raise ChunkError(f"{root}: no snapshots (poll --snapshots makes them while the chunk runs)")
+    if not (its := [i for i in its if i > since]):
+        raise ChunkError(f"{root}: no snapshots after iteration {since}")
 
     def folders(sel):
         return [d for i in sel for a in actors if (d := root / f"it{i:06d}_{a}").is_dir() and (d / "policy.onnx").is_file()]
@@ -773,6 +777,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     n.add_argument("dest", type=Path)
     n.add_argument("--max-mb", type=float, default=CALL_BYTES_FOR_SNAPSHOTS / 2**20)
     n.add_argument("--actor", choices=("ema", "online", "both"), default="both")
+    n.add_argument("--since", type=int, default=0, metavar="N", help="only snapshots of iterations after N")
     c = sub.add_parser("collect", help="copy the newest artifact, metrics, config and log tail into DIR")
     c.add_argument("dest", type=Path)
     c.add_argument("--log-lines", type=int, default=400)
@@ -795,7 +800,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return poll(home, args.seconds, snapshots=args.snapshots)
         if args.verb == "snapshots":
             actors = SNAPSHOT_ACTORS if args.actor == "both" else (args.actor,)
-            pack_snapshots(home, args.dest, int(args.max_mb * 2**20), actors)
+            pack_snapshots(home, args.dest, int(args.max_mb * 2**20), actors, since=args.since)
             return 0
         if args.verb == "pack":
             from stablemimic_jax.paths import lafan_dir

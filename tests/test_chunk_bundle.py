@@ -141,7 +141,8 @@ def test_bundle_checks(parts, tmp_path, monkeypatch, capsys):
 
 def test_pack_snapshots_fits_one_return(tmp_path, capsys):
     """``chunk snapshots``: every folder when all fit, else evenly spaced iterations with the first
-    and the newest; one actor alone; no snapshots or one too big: one error."""
+    and the newest; one actor alone; only those after an iteration; no snapshots or one too big:
+    one error."""
     import tarfile
     home = tmp_path / "home"
     with pytest.raises(chunk.ChunkError, match="no snapshots"):
@@ -166,6 +167,13 @@ def test_pack_snapshots_fits_one_return(tmp_path, capsys):
         chunk.pack_snapshots(home, tmp_path / "none", max_bytes=100)
     assert chunk.main(["--home", str(home), "snapshots", str(tmp_path / "cli"), "--actor", "online"]) == 0
     assert (tmp_path / "cli" / "snapshots.tar").is_file()
+    # --since: a later call brings back only the iterations an earlier one did not
+    assert chunk.main(["--home", str(home), "snapshots", str(tmp_path / "later"), "--since", "300"]) == 0
+    with tarfile.open(tmp_path / "later" / "snapshots.tar") as t:
+        assert sorted({m.name.split("/")[0] for m in t.getmembers()}) == [
+            f"it000{i}00_{a}" for i in (4, 5) for a in ("ema", "online")]
+    with pytest.raises(chunk.ChunkError, match="after iteration 500"):
+        chunk.pack_snapshots(home, tmp_path / "none", since=500)
 
 
 def test_watch_warns_of_a_collapse_from_the_runs_curve(tmp_path):
