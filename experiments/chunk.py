@@ -29,7 +29,7 @@ collapse (``watch``: time to stop an arm and keep its best snapshot). Exit statu
 --policy`` folder) while it waits, on the CPU, so a stretch keeps every 2 minutes' policy and not
 only its last artifact.
 ``snapshots DIR`` puts the snapshot folders that fit one return (60 MiB; evenly spaced iterations
-when not all do) into one ``DIR/snapshots.tar``; ``--since N`` only those after iteration N (what an
+when not all do) into ``DIR/snapshots_<k>.tar`` (at most 7 files of 16 MiB); ``--since N`` only those after iteration N (what an
 earlier call did not bring back).
 ``collect DIR`` copies what must outlast the machine into DIR: ``artifact/`` (parts + manifest),
 ``metrics.csv``, ``config.json``, ``train_log_tail.txt`` and ``chunk.json`` (date, GPU, minutes,
@@ -68,6 +68,7 @@ NEEDED_MODULES = ("jax", "mujoco", "mujoco.mjx", "brax", "flax", "optax", "orbax
                   "trimesh")
 MAX_FILES, MAX_FILE_BYTES = 8, 16 * 2**20
 CALL_BYTES_FOR_SNAPSHOTS = 60 * 2**20  # a return brings at most 64 MiB
+TAR_END_BYTES = 10240  # a ustar's two end blocks and the padding to its 10 KiB record, at most
 
 
 class ChunkError(RuntimeError):
@@ -581,13 +582,34 @@ def snapshot(home: Path, job: dict, actors: Sequence[str] = SNAPSHOT_ACTORS, pyt
     return made
 
 
+def _tar_bytes(folder: Path) -> int:
+    """The bytes ``folder`` takes in a ustar: a 512-byte header per member, data padded to 512."""
+    return 512 + sum(512 + -(-f.stat().st_size // 512) * 512 for f in folder.iterdir() if f.is_file())
+
+
+def _parts(folders: list[Path], part_bytes: int) -> list[list[Path]] | None:
+    """``folders`` in order, grouped into tars of at most ``part_bytes`` each (None: one is over)."""
+    parts, cur, used = [], [], 0
+    for d in folders:
+        b = _tar_bytes(d)
+        if b + TAR_END_BYTES > part_bytes:
+            return None
+        if cur and used + b + TAR_END_BYTES > part_bytes:
+            parts.append(cur)
+            cur, used = [], 0
+        cur.append(d)
+        used += b
+    return parts + ([cur] if cur else [])
+
+
 def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPSHOTS,
-                   actors: Sequence[str] = SNAPSHOT_ACTORS, since: int = 0) -> tuple[Path, list[str]]:
-    """``<dest>/snapshots.tar`` of the snapshot folders of ``actors`` under ``max_bytes``: all of
-    them when they fit, else evenly spaced iterations, the first and the newest among them (one:
-    the newest). ``since``: only iterations after it (a later call brings back only what an earlier
-    one did not).
-    One file, so that a return's 8-file limit does not bind. Returns the tar and the names in it."""
+                   actors: Sequence[str] = SNAPSHOT_ACTORS, since: int = 0, part_bytes: int = MAX_FILE_BYTES,
+                   max_parts: int = MAX_FILES - 1) -> tuple[list[Path], list[str]]:
+    """``<dest>/snapshots_<k>.tar`` of the snapshot folders of ``actors``: all of them when they fit
+    ``max_bytes`` in at most ``max_parts`` tars of at most ``part_bytes`` each (a return brings back
+    8 files of 16 MiB: one is left for the metrics), else evenly spaced iterations, the first and
+    the newest among them (one: the newest). ``since``: only iterations after it (a later call
+    brings back only what an earlier one did not). Returns the tars and the folder names in them."""
     root = home / SNAPSHOT_DIR
     its = sorted({int(d.name[2:8]) for d in root.glob("it??????_*") if d.is_dir()
                   and d.name.split("_", 1)[1] in actors and (d / "policy.onnx").is_file()})
@@ -599,33 +621,44 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
     def folders(sel):
         return [d for i in sel for a in actors if (d := root / f"it{i:06d}_{a}").is_dir() and (d / "policy.onnx").is_file()]
 
-    def size(sel):
-        return sum(f.stat().st_size for d in folders(sel) for f in d.iterdir() if f.is_file())
+    def fits(sel):
+        parts = _parts(folders(sel), part_bytes)
+        ok = parts is not None and len(parts) <= max_parts and \
+            sum(_tar_bytes(d) for d in folders(sel)) + TAR_END_BYTES * len(parts) <= max_bytes
+        return parts if ok else None
 
     k = len(its)
-    pick = its
+    pick, parts = its, None
     while k > 0:
         pick = its if k == len(its) else [its[-1]] if k == 1 else \
             sorted({its[round(j * (len(its) - 1) / (k - 1))] for j in range(k)})
-        if size(pick) <= max_bytes:
+        if (parts := fits(pick)) is not None:
             break
         k -= 1
     if k == 0:
-        raise ChunkError(f"one snapshot is over {max_bytes / 2**20:.1f} MiB; nothing packed")
+        raise ChunkError(f"one snapshot is over {min(max_bytes, part_bytes) / 2**20:.1f} MiB; nothing packed")
     dest.mkdir(parents=True, exist_ok=True)
-    out = dest / "snapshots.tar"
-    tmp = dest / ".snapshots.tar.tmp"
-    chosen = folders(pick)
-    names = [d.name for d in chosen]
-    with tarfile.open(tmp, "w") as t:
-        for d in chosen:
-            t.add(d, arcname=d.name)
-    tmp.rename(out)
+    for old in dest.glob("snapshots_*.tar"):  # a file left from an earlier pack in DIR is not this one's
+        old.unlink()
+    tars, names = [], []
+    for n, part in enumerate(parts):
+        out = dest / f"snapshots_{n:02d}.tar"
+        tmp = dest / f".{out.name}.tmp"
+        with tarfile.open(tmp, "w", format=tarfile.USTAR_FORMAT) as t:  # no pax headers: sizes as counted
+            for d in part:
+                t.add(d, arcname=d.name)
+        if (got := tmp.stat().st_size) > part_bytes:  # the count above is wrong: never hand back a file that cannot return
+            tmp.unlink()
+            raise ChunkError(f"{out}: {got} bytes over {part_bytes}")
+        tmp.rename(out)
+        tars.append(out)
+        names += [d.name for d in part]
     left = [f"it{i:06d}" for i in its if i not in pick]
-    print(f"packed {len(names)} snapshot folders into {out} ({out.stat().st_size / 2**20:.1f} MiB): "
+    total = sum(t.stat().st_size for t in tars)
+    print(f"packed {len(names)} snapshot folders into {len(tars)} tar(s) in {dest} ({total / 2**20:.1f} MiB): "
           + ", ".join(names) + (f"; left out (over {max_bytes / 2**20:.1f} MiB): {', '.join(left)}" if left else ""),
           flush=True)
-    return out, names
+    return tars, names
 
 
 # ====================================================================== bundle
@@ -773,7 +806,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("seconds", type=float)
     p.add_argument("--snapshots", action="store_true",
                    help="export each new artifact's EMA and online actors to <home>/snapshots/ while waiting")
-    n = sub.add_parser("snapshots", help="one snapshots.tar in DIR of the snapshot folders that fit one return")
+    n = sub.add_parser("snapshots", help="snapshots_<k>.tar in DIR: the snapshot folders that fit one return")
     n.add_argument("dest", type=Path)
     n.add_argument("--max-mb", type=float, default=CALL_BYTES_FOR_SNAPSHOTS / 2**20)
     n.add_argument("--actor", choices=("ema", "online", "both"), default="both")

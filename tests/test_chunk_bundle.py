@@ -141,8 +141,8 @@ def test_bundle_checks(parts, tmp_path, monkeypatch, capsys):
 
 def test_pack_snapshots_fits_one_return(tmp_path, capsys):
     """``chunk snapshots``: every folder when all fit, else evenly spaced iterations with the first
-    and the newest; one actor alone; only those after an iteration; no snapshots or one too big:
-    one error."""
+    and the newest; tars of at most one returned file's bytes, at most 7 of them; one actor alone;
+    only those after an iteration; no snapshots or one too big: one error."""
     import tarfile
     home = tmp_path / "home"
     with pytest.raises(chunk.ChunkError, match="no snapshots"):
@@ -154,24 +154,40 @@ def test_pack_snapshots_fits_one_return(tmp_path, capsys):
             (d / "policy.onnx").write_bytes(b"x" * 1000)
             (d / "policy.json").write_text("{}")
     (home / "snapshots" / ".it000600_ema.tmp").mkdir()  # an export in progress is not a snapshot
-    tar, names = chunk.pack_snapshots(home, tmp_path / "all")
-    assert len(names) == 10
-    with tarfile.open(tar) as t:
-        assert sorted({m.name.split("/")[0] for m in t.getmembers()}) == sorted(names)
-    _, names = chunk.pack_snapshots(home, tmp_path / "three", max_bytes=3 * 2 * 1002 + 10)
+
+    def members(tars):
+        out = []
+        for tar in tars:
+            with tarfile.open(tar) as t:
+                out += sorted({m.name.split("/")[0] for m in t.getmembers()})
+        return out
+    tars, names = chunk.pack_snapshots(home, tmp_path / "all")
+    assert len(names) == 10 and len(tars) == 1 and members(tars) == sorted(names)
+    folder = chunk._tar_bytes(home / "snapshots" / "it000100_ema")  # 3 headers, 1,000 + 2 bytes padded to 512
+    assert folder == 3 * 512 + 1024 + 512
+    # one returned file holds 3 folders: 4 tars for all 10, each under its limit, nothing lost
+    part = 3 * folder + chunk.TAR_END_BYTES
+    tars, names = chunk.pack_snapshots(home, tmp_path / "parts", part_bytes=part)
+    assert [t.name for t in tars] == [f"snapshots_0{k}.tar" for k in range(4)] and len(names) == 10
+    assert all(t.stat().st_size <= part for t in tars) and members(tars) == names
+    # at most max_parts files: evenly spaced iterations, the first and the newest among them
+    _, names = chunk.pack_snapshots(home, tmp_path / "parts", part_bytes=part, max_parts=2)  # 6 folders
+    assert names == [f"it000{i}00_{a}" for i in (1, 3, 5) for a in ("ema", "online")]
+    assert sorted(p.name for p in (tmp_path / "parts").glob("*.tar")) == ["snapshots_00.tar", "snapshots_01.tar"]
+    _, names = chunk.pack_snapshots(home, tmp_path / "three", max_bytes=6 * folder + chunk.TAR_END_BYTES)
     assert names == [f"it000{i}00_{a}" for i in (1, 3, 5) for a in ("ema", "online")]
     assert "left out" in capsys.readouterr().out
-    _, names = chunk.pack_snapshots(home, tmp_path / "ema", max_bytes=2 * 1002 + 10, actors=("ema",))
+    _, names = chunk.pack_snapshots(home, tmp_path / "ema", max_bytes=2 * folder + chunk.TAR_END_BYTES, actors=("ema",))
     assert names == ["it000100_ema", "it000500_ema"]
     with pytest.raises(chunk.ChunkError, match="over"):
         chunk.pack_snapshots(home, tmp_path / "none", max_bytes=100)
+    with pytest.raises(chunk.ChunkError, match="over"):
+        chunk.pack_snapshots(home, tmp_path / "none", part_bytes=folder)
     assert chunk.main(["--home", str(home), "snapshots", str(tmp_path / "cli"), "--actor", "online"]) == 0
-    assert (tmp_path / "cli" / "snapshots.tar").is_file()
+    assert (tmp_path / "cli" / "snapshots_00.tar").is_file()
     # --since: a later call brings back only the iterations an earlier one did not
     assert chunk.main(["--home", str(home), "snapshots", str(tmp_path / "later"), "--since", "300"]) == 0
-    with tarfile.open(tmp_path / "later" / "snapshots.tar") as t:
-        assert sorted({m.name.split("/")[0] for m in t.getmembers()}) == [
-            f"it000{i}00_{a}" for i in (4, 5) for a in ("ema", "online")]
+    assert members([tmp_path / "later" / "snapshots_00.tar"]) == [f"it000{i}00_{a}" for i in (4, 5) for a in ("ema", "online")]
     with pytest.raises(chunk.ChunkError, match="after iteration 500"):
         chunk.pack_snapshots(home, tmp_path / "none", since=500)
 

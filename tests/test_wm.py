@@ -316,7 +316,7 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
     assert (tmp_path / "o.onnx").read_bytes() != (tmp_path / "p.onnx").read_bytes()
 
     # `chunk poll --snapshots`: the artifact's actors as `evaluate --policy` folders, the same bytes
-    # as the exports above, once per iteration; `chunk snapshots` brings them back in one tar
+    # as the exports above, once per iteration; `chunk snapshots` brings them back in tars of one returned file each
     from experiments import chunk
     repo = Path(__file__).resolve().parents[1]
     job = {"run_dir": str(tmp_path / "a"), "code": str(repo), "site": []}
@@ -327,8 +327,9 @@ def test_wm_run_learns_logs_resumes_exactly_and_exports(wm_tiny, tmp_path):
     assert (made[1] / "policy.onnx").read_bytes() == (tmp_path / "o.onnx").read_bytes()
     assert (made[0] / "policy.json").is_file() and not list((home / "snapshots").glob(".*"))
     assert chunk.snapshot(home, job, stream=io.StringIO()) == []  # nothing new
-    tar, names = chunk.pack_snapshots(home, tmp_path / "out")
-    assert names == ["it000004_ema", "it000004_online"] and tar.stat().st_size > 2_000_000
+    tars, names = chunk.pack_snapshots(home, tmp_path / "out")
+    assert names == ["it000004_ema", "it000004_online"] and sum(t.stat().st_size for t in tars) > 2_000_000
+    assert all(t.stat().st_size <= chunk.MAX_FILE_BYTES for t in tars)
 
 
 def test_freeze_motion_holds_the_deployed_motion_expert(wm_tiny):
