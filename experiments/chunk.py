@@ -4,6 +4,7 @@
                                       [--source PATH] [--bundle DIR] [-- TRAIN ARGS...]
     python -m experiments.chunk poll SECONDS [--snapshots] [--home DIR]
     python -m experiments.chunk snapshots DIR [--max-mb 60] [--actor ema|online|both] [--since N] [--home DIR]
+    python -m experiments.chunk stop [SECONDS] [--snapshots] [--home DIR]
     python -m experiments.chunk collect DIR [--home DIR] [--log-lines N]
     python -m experiments.chunk pack DIR --source RUN [--wheels DIR] [--clips DIR]
 
@@ -28,6 +29,10 @@ collapse (``watch``: time to stop an arm and keep its best snapshot). Exit statu
 ``<home>/snapshots/it<N>_<actor>/`` (``policy.onnx`` + ``policy.json``, 5 MB each: an ``evaluate
 --policy`` folder) while it waits, on the CPU, so a stretch keeps every 2 minutes' policy and not
 only its last artifact.
+``stop [SECONDS]`` ends the chunk now, as its ``--minutes`` would (SIGTERM to the train: it finishes
+the iteration, saves a checkpoint and the artifact, exits 143), then polls until it has: the way to
+end an arm whose ``watch`` warns (a ``pkill -f`` in the same device command matches that command's
+own shell and ends it).
 ``snapshots DIR`` puts the snapshot folders that fit one return (60 MiB; evenly spaced iterations
 when not all do) into ``DIR/snapshots_<k>.tar`` (at most 7 files of 16 MiB); ``--since N`` only those after iteration N (what an
 earlier call did not bring back).
@@ -68,6 +73,7 @@ NEEDED_MODULES = ("jax", "mujoco", "mujoco.mjx", "brax", "flax", "optax", "orbax
                   "trimesh")
 MAX_FILES, MAX_FILE_BYTES = 8, 16 * 2**20
 CALL_BYTES_FOR_SNAPSHOTS = 60 * 2**20  # a return brings at most 64 MiB
+STOPPED_BY_SIGTERM = 143  # experiments.train's exit status after a SIGTERM's checkpoint
 TAR_END_BYTES = 10240  # a ustar's two end blocks and the padding to its 10 KiB record, at most
 
 
@@ -474,6 +480,37 @@ def poll(home: Path, seconds: float, stream=None, snapshots: bool = False) -> in
     return rc if rc is not None else 1
 
 
+def _children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (Linux ``/proc``; else ``pgrep -P``)."""
+    try:
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except (OSError, ValueError):
+        r = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True)
+        return [int(x) for x in r.stdout.split()]
+
+
+def stop(home: Path, seconds: float, stream=None, snapshots: bool = False) -> int:
+    """Stop the running chunk now (an arm whose ``watch`` warns): SIGTERM to the train process,
+    which finishes its iteration, saves a checkpoint and the artifact, and exits with 143; then
+    `poll` until it has (at most ``seconds``; ``snapshots``: the stop's artifact is exported too).
+    The ``sh`` that started it stays, so its exit status is still written. 0 once stopped so."""
+    import signal
+    stream = stream or sys.stdout
+    job = _read_job(home)
+    if not _alive(home, job):
+        print("chunk not running; nothing to stop", file=stream, flush=True)
+    else:
+        pids = _children(job["pid"])
+        if not pids:
+            raise ChunkError(f"chunk pid {job['pid']} has no train process to stop")
+        for pid in pids:
+            os.kill(pid, signal.SIGTERM)
+        print(f"stop: SIGTERM to the train process {', '.join(map(str, pids))}: it saves a checkpoint and the "
+              "artifact, then exits", file=stream, flush=True)
+    rc = poll(home, seconds, stream=stream, snapshots=snapshots)
+    return 0 if rc == STOPPED_BY_SIGTERM else rc
+
+
 # ====================================================================== collect
 def collect(home: Path, dest: Path, log_lines: int = 400) -> list[Path]:
     job = _read_job(home)
@@ -811,6 +848,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     n.add_argument("--max-mb", type=float, default=CALL_BYTES_FOR_SNAPSHOTS / 2**20)
     n.add_argument("--actor", choices=("ema", "online", "both"), default="both")
     n.add_argument("--since", type=int, default=0, metavar="N", help="only snapshots of iterations after N")
+    t = sub.add_parser("stop", help="SIGTERM the train (checkpoint + artifact, then exit), then poll")
+    t.add_argument("seconds", type=float, nargs="?", default=120.0, help="wait at most this long for it to end")
+    t.add_argument("--snapshots", action="store_true", help="export the stop's artifact as poll --snapshots does")
     c = sub.add_parser("collect", help="copy the newest artifact, metrics, config and log tail into DIR")
     c.add_argument("dest", type=Path)
     c.add_argument("--log-lines", type=int, default=400)
@@ -831,6 +871,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ChunkError("train arguments after -- belong to `start`")
         if args.verb == "poll":
             return poll(home, args.seconds, snapshots=args.snapshots)
+        if args.verb == "stop":
+            return stop(home, args.seconds, snapshots=args.snapshots)
         if args.verb == "snapshots":
             actors = SNAPSHOT_ACTORS if args.actor == "both" else (args.actor,)
             pack_snapshots(home, args.dest, int(args.max_mb * 2**20), actors, since=args.since)

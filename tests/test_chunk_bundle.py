@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import io
 import json
 import os
 import subprocess
@@ -217,3 +218,38 @@ def test_watch_warns_of_a_collapse_from_the_runs_curve(tmp_path):
     assert len(warn) == 3, lines
     assert "3.5x" in warn[0] and "0.90" in warn[1] and "100 of the last 100" in warn[2], warn
     assert chunk.watch(tmp_path / "none.csv") == []
+
+
+def test_stop_ends_the_train_and_keeps_its_exit_status(tmp_path):
+    """``chunk stop``: SIGTERM reaches the train process (not the ``sh`` that started it, which
+    still writes the exit status); the train's 143 after its checkpoint counts as stopped (0);
+    a second stop finds nothing to stop; no chunk here: one error."""
+    import time
+    home = tmp_path / "home"
+    home.mkdir()
+    with pytest.raises(chunk.ChunkError, match="no chunk was started"):
+        chunk.stop(home, 1)
+    train = ("import signal, sys, time\n"
+             "def on_term(*_):\n"
+             "    print('saved a checkpoint', flush=True); sys.exit(143)\n"
+             "signal.signal(signal.SIGTERM, on_term)\n"
+             "print('it 1', flush=True)\n"
+             "time.sleep(60)\n")
+    (tmp_path / "train.py").write_text(train)
+    log, rc_file = home / "train_log.txt", home / "job.rc"
+    with open(log, "ab") as f:
+        proc = subprocess.Popen(["sh", "-c", f"{sys.executable} {tmp_path / 'train.py'}; echo $? > {rc_file}"],
+                                stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+    job = {"pid": proc.pid, "log": str(log), "rc_file": str(rc_file), "code": str(tmp_path), "run_dir": None,
+           "started": time.time()}
+    (home / "job.json").write_text(json.dumps(job))
+    t_end = time.time() + 30
+    while "it 1" not in log.read_text() and time.time() < t_end:  # the handler is set before the print
+        time.sleep(0.05)
+    out = io.StringIO()
+    assert chunk.stop(home, 30, stream=out) == 0, out.getvalue()
+    proc.wait(timeout=10)
+    assert rc_file.read_text().strip() == "143" and "saved a checkpoint" in log.read_text()
+    assert "SIGTERM to the train process" in out.getvalue() and "finished (exit 143)" in out.getvalue()
+    out = io.StringIO()
+    assert chunk.stop(home, 1, stream=out) == 0 and "nothing to stop" in out.getvalue()
