@@ -6,7 +6,8 @@
     python -m experiments.chunk snapshots DIR [--max-mb 60] [--actor ema|online|both] [--since N] [--home DIR]
     python -m experiments.chunk stop [SECONDS] [--snapshots] [--home DIR]
     python -m experiments.chunk collect DIR [--home DIR] [--log-lines N]
-    python -m experiments.chunk pack DIR --source RUN [--wheels DIR] [--clips DIR]
+    python -m experiments.chunk cache DIR [--home DIR]
+    python -m experiments.chunk pack DIR --source RUN [--wheels DIR] [--clips DIR] [--cache DIR]
 
 ``start`` makes a machine ready and starts one chunk of training, detached:
   1. installs the missing packages from a folder of wheels (``--wheels``, default ``.whl/`` of
@@ -40,6 +41,11 @@ earlier call did not bring back).
 ``metrics.csv``, ``config.json``, ``train_log_tail.txt`` and ``chunk.json`` (date, GPU, minutes,
 iterations from -> to; the row ``publish_policy`` adds to the policy's chunk table): at most 8
 files of at most 16 MiB. ``train --resume DIR`` continues from it on any machine.
+``cache DIR`` puts the chunk's compile cache (``<home>/jax_cache``, written once the first compile
+ends) into ``DIR/jax_cache_<k>.tar`` (at most 7 files of 16 MiB, newest entries first), and ``pack
+--cache DIR`` carries them in the next bundle, which ``start`` unpacks into its home's cache: a
+fresh machine then loads the programs instead of compiling them (374-518 s of every stretch so far)
+where the code, shapes, jax version and device kind are the same.
 ``pack DIR --source RUN`` (here, before a stretch) makes one bundle of what a bare GPU machine
 needs: the wheels installed and stripped (``site.tar.xz``), the clips (``clips.tar.xz``) and the
 run to continue (``<run name>/``: its artifact and config), about 54 MB with a world-model artifact,
@@ -624,11 +630,18 @@ def _tar_bytes(folder: Path) -> int:
     return 512 + sum(512 + -(-f.stat().st_size // 512) * 512 for f in folder.iterdir() if f.is_file())
 
 
-def _parts(folders: list[Path], part_bytes: int) -> list[list[Path]] | None:
-    """``folders`` in order, grouped into tars of at most ``part_bytes`` each (None: one is over)."""
+def _file_tar_bytes(f: Path) -> int:
+    """The bytes one file takes in a ustar: its header, its data padded to 512."""
+    return 512 + -(-f.stat().st_size // 512) * 512
+
+
+def _parts(folders: list[Path], part_bytes: int, size=None) -> list[list[Path]] | None:
+    """``folders`` (or files, with ``size`` their `_file_tar_bytes`) in order, grouped into tars of
+    at most ``part_bytes`` each (None: one is over)."""
+    size = size or _tar_bytes
     parts, cur, used = [], [], 0
     for d in folders:
-        b = _tar_bytes(d)
+        b = size(d)
         if b + TAR_END_BYTES > part_bytes:
             return None
         if cur and used + b + TAR_END_BYTES > part_bytes:
@@ -698,6 +711,82 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
     return tars, names
 
 
+# ====================================================================== compile cache
+# A fresh GPU machine compiles the train's programs from scratch: 374-518 s of every stretch so
+# far (`time/compile_s`), a quarter of a 30-minute budget; a second chunk on the same machine with
+# JAX's persistent cache took 154 s. `cache DIR` brings the chunk's cache back (tars of one returned
+# file each) and `pack --cache DIR` puts them into the next bundle, which `start` unpacks into the
+# chunk's cache folder. An entry hits only on the same code, shapes, jax/XLA version and device kind.
+CACHE_DIR = "jax_cache"
+CACHE_TAR = "jax_cache_{:02d}.tar"
+
+
+def _cache_entry_bytes(f: Path) -> int:
+    """An entry's bytes in a GNU tar, counted high: its key names run past ustar's 100 characters
+    and take a long-name header (512) and the name's block (512, for names under 512)."""
+    return _file_tar_bytes(f) + 1024
+
+
+def pack_cache(home: Path, dest: Path, part_bytes: int = MAX_FILE_BYTES, max_parts: int = MAX_FILES - 1,
+               stream=None) -> tuple[list[Path], list[str]]:
+    """``<dest>/jax_cache_<k>.tar``: the entries of ``<home>/jax_cache``, at most ``max_parts`` tars of
+    at most ``part_bytes`` each, oldest entries left out first when not all fit (each is whole or
+    absent: a half entry would not load). Returns the tars and the entries left out."""
+    stream = stream or sys.stdout
+    root = home / CACHE_DIR
+    files = sorted((f for f in root.rglob("*") if f.is_file()), key=lambda f: (-f.stat().st_mtime, str(f))) \
+        if root.is_dir() else []
+    if not files:
+        raise ChunkError(f"{root}: no compile-cache entries (a chunk writes them once its first compile ends)")
+    keep, left = [], []
+    for f in files:  # newest first: the entries of this code's programs
+        if _cache_entry_bytes(f) + TAR_END_BYTES > part_bytes:
+            left.append(f)
+            continue
+        parts = _parts(keep + [f], part_bytes, size=_cache_entry_bytes)
+        if parts is not None and len(parts) <= max_parts:
+            keep.append(f)
+        else:
+            left.append(f)
+    if not keep:
+        raise ChunkError(f"{root}: every entry is over {part_bytes / 2**20:.1f} MiB; nothing packed")
+    dest.mkdir(parents=True, exist_ok=True)
+    for old in dest.glob("jax_cache_*.tar"):
+        old.unlink()
+    tars = []
+    for n, part in enumerate(_parts(keep, part_bytes, size=_cache_entry_bytes)):
+        out = dest / CACHE_TAR.format(n)
+        tmp = dest / f".{out.name}.tmp"
+        with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as t:
+            for f in part:
+                t.add(f, arcname=str(f.relative_to(root)))
+        if (got := tmp.stat().st_size) > part_bytes:
+            tmp.unlink()
+            raise ChunkError(f"{out}: {got} bytes over {part_bytes}")
+        tmp.rename(out)
+        tars.append(out)
+    total = sum(t.stat().st_size for t in tars)
+    print(f"packed {len(keep)} compile-cache entries into {len(tars)} tar(s) in {dest} ({total / 2**20:.1f} MiB)"
+          + (f"; left out {len(left)} ({sum(f.stat().st_size for f in left) / 2**20:.1f} MiB, over what one "
+             "return brings)" if left else ""), file=stream, flush=True)
+    return tars, [str(f.relative_to(root)) for f in left]
+
+
+def restore_cache(tars: Sequence[Path], home: Path) -> int:
+    """Unpack compile-cache tars into ``<home>/jax_cache`` (entries already there are kept: the
+    same key is the same program). Returns the number of entries added."""
+    root = home / CACHE_DIR
+    root.mkdir(parents=True, exist_ok=True)
+    added = 0
+    for tar in tars:
+        with tarfile.open(tar) as t:
+            for m in t.getmembers():
+                if m.isfile() and not (root / m.name).exists():
+                    t.extract(m, root, filter="data")
+                    added += 1
+    return added
+
+
 # ====================================================================== bundle
 # A device call carries at most 64 MiB. The wheels (21 MB), the 14 clips (25 MB of CSV) and a
 # world-model artifact (39 MB) do not fit in one as they are, so a stretch took two calls: one to
@@ -734,11 +823,13 @@ def _tree_bytes() -> int | None:
     return sum((REPO / f).stat().st_size for f in out.split("\0") if f and (REPO / f).is_file())
 
 
-def pack(dest: Path, source: Path, wheels: Path, clips: Path, python: str = sys.executable) -> dict:
+def pack(dest: Path, source: Path, wheels: Path, clips: Path, python: str = sys.executable,
+         cache: Path | None = None) -> dict:
     """Write the bundle ``dest``: ``site.tar.xz`` (the wheels, pip-installed into one folder,
     without ``SITE_STRIP`` and ``__pycache__``), ``clips.tar.xz`` (``clips``' files), ``<name>/``
-    (``source``'s artifact and config.json; name: the run's folder name) and ``bundle.json`` (each
-    file's bytes and sha256). Returns bundle.json's content."""
+    (``source``'s artifact and config.json; name: the run's folder name), with ``cache`` (a folder
+    of `pack_cache`'s ``jax_cache_<k>.tar``) those tars under ``jax_cache/``, and ``bundle.json``
+    (each file's bytes and sha256). Returns bundle.json's content."""
     from stablemimic_jax.runs.artifact import find_artifact, read_manifest
     whls = sorted(wheels.glob("*.whl")) if wheels.is_dir() else []
     if not whls:
@@ -750,6 +841,15 @@ def pack(dest: Path, source: Path, wheels: Path, clips: Path, python: str = sys.
     if art is None:
         raise ChunkError(f"{source}: no resume artifact (artifact/manifest.json) to pack")
     _, manifest = read_manifest(art)  # every part's size and sha256
+    cache_tars = sorted(cache.glob("jax_cache_*.tar")) if cache is not None and cache.is_dir() else []
+    if cache is not None and not cache_tars:
+        raise ChunkError(f"{cache}: no compile-cache tars (jax_cache_*.tar, from `chunk cache DIR`)")
+    for tar in cache_tars:
+        try:
+            with tarfile.open(tar) as t:
+                t.getmembers()
+        except tarfile.TarError as e:
+            raise ChunkError(f"{tar}: not a readable tar ({e})") from e
     _check_not_tracked(dest)
     named = source.resolve()
     name = (named.parent if named.name == "artifact" else named).name
@@ -772,6 +872,9 @@ def pack(dest: Path, source: Path, wheels: Path, clips: Path, python: str = sys.
     folder = art.parent if art.name == "artifact" else None
     if folder is not None and (folder / "config.json").is_file():
         shutil.copy2(folder / "config.json", tmp / name / "config.json")
+    for tar in cache_tars:
+        (tmp / CACHE_DIR).mkdir(exist_ok=True)
+        shutil.copy2(tar, tmp / CACHE_DIR / tar.name)
     files = sorted(p for p in tmp.rglob("*") if p.is_file())
     info = {"run": name, "iteration": int(manifest["iteration"]), "source": str(named), "clips": str(clips.resolve()),
             "wheels": [w.name for w in whls], "created": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -816,7 +919,10 @@ def unpack_bundle(bundle: Path, home: Path) -> dict[str, Path]:
             with tarfile.open(bundle / name) as t:
                 t.extractall(dest, filter="data")
         (dest / ".unpacked").write_text(json.dumps({"bundle": str(bundle.resolve()), "time": time.time()}))
-    print(f"bundle {bundle}: site and clips in {dest}; run {bundle / run}", flush=True)
+    tars = sorted(bundle / rel for rel in files if rel.startswith(f"{CACHE_DIR}/"))
+    added = restore_cache(tars, home) if tars else 0
+    print(f"bundle {bundle}: site and clips in {dest}; run {bundle / run}"
+          + (f"; {added} compile-cache entries added to {home / CACHE_DIR}" if tars else ""), flush=True)
     return {"site": dest / "site", "clips": dest / "clips", "run": bundle / run}
 
 
@@ -851,6 +957,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     t = sub.add_parser("stop", help="SIGTERM the train (checkpoint + artifact, then exit), then poll")
     t.add_argument("seconds", type=float, nargs="?", default=120.0, help="wait at most this long for it to end")
     t.add_argument("--snapshots", action="store_true", help="export the stop's artifact as poll --snapshots does")
+    j = sub.add_parser("cache", help="jax_cache_<k>.tar in DIR: the chunk's compile cache, for the next bundle")
+    j.add_argument("dest", type=Path)
     c = sub.add_parser("collect", help="copy the newest artifact, metrics, config and log tail into DIR")
     c.add_argument("dest", type=Path)
     c.add_argument("--log-lines", type=int, default=400)
@@ -859,6 +967,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     k.add_argument("--source", type=Path, required=True, help="the run (or artifact) the stretch continues")
     k.add_argument("--wheels", type=Path, default=REPO / ".whl")
     k.add_argument("--clips", type=Path, default=None, help="the clips folder (default: paths.lafan_dir())")
+    k.add_argument("--cache", type=Path, default=None, help="a folder of jax_cache_<k>.tar (`chunk cache`) to carry")
     args = ap.parse_args(argv)
     home = args.home or default_home()
     try:
@@ -871,6 +980,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ChunkError("train arguments after -- belong to `start`")
         if args.verb == "poll":
             return poll(home, args.seconds, snapshots=args.snapshots)
+        if args.verb == "cache":
+            pack_cache(home, args.dest)
+            return 0
         if args.verb == "stop":
             return stop(home, args.seconds, snapshots=args.snapshots)
         if args.verb == "snapshots":
@@ -879,7 +991,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.verb == "pack":
             from stablemimic_jax.paths import lafan_dir
-            pack(args.dest, args.source, args.wheels, args.clips or lafan_dir())
+            pack(args.dest, args.source, args.wheels, args.clips or lafan_dir(), cache=args.cache)
             return 0
         collect(home, args.dest, args.log_lines)
         return 0

@@ -253,3 +253,52 @@ def test_stop_ends_the_train_and_keeps_its_exit_status(tmp_path):
     assert "SIGTERM to the train process" in out.getvalue() and "finished (exit 143)" in out.getvalue()
     out = io.StringIO()
     assert chunk.stop(home, 1, stream=out) == 0 and "nothing to stop" in out.getvalue()
+
+
+def test_compile_cache_travels_from_one_machine_to_the_next(parts, tmp_path):
+    """``chunk cache``: the chunk's compile-cache entries (names past ustar's 100 characters, a
+    subfolder) in tars of at most one returned file each, newest first, an entry whole or left out;
+    ``pack --cache`` carries them (in bundle.json, sha256-checked) and unpacking the bundle puts
+    them into the next home's cache, byte for byte, keeping entries already there."""
+    import os
+    import tarfile
+    wheels, clips, run = parts
+    home = tmp_path / "gpu1"
+    root = home / "jax_cache"
+    (root / "xla_gpu_kernel_cache").mkdir(parents=True)
+    entries = {f"jit__train_step-{k:064x}-cache": bytes([k]) * (3000 + 700 * k) for k in range(6)}
+    entries["xla_gpu_kernel_cache/kernels.bin"] = b"k" * 100
+    for k, (name, data) in enumerate(entries.items()):
+        (root / name).write_bytes(data)
+        os.utime(root / name, (1000 + k, 1000 + k))  # the later, the newer
+    with pytest.raises(chunk.ChunkError, match="no compile-cache entries"):
+        chunk.pack_cache(tmp_path / "none", tmp_path / "o")
+    out = io.StringIO()
+    tars, left = chunk.pack_cache(home, tmp_path / "back", stream=out)
+    assert left == [] and [t.name for t in tars] == ["jax_cache_00.tar"], out.getvalue()
+    # two returned files of 16 KiB: the oldest entries stay behind, whole
+    small = 16 * 1024
+    tars, left = chunk.pack_cache(home, tmp_path / "small", part_bytes=small, max_parts=2, stream=out)
+    assert len(tars) == 2 and all(t.stat().st_size <= small for t in tars)
+    assert left and all(name.startswith("jit__train_step-") for name in left)
+    packed = []
+    for t in tars:
+        with tarfile.open(t) as tf:
+            packed += [m.name for m in tf.getmembers() if m.isfile()]
+    assert sorted(packed + left) == sorted(entries)
+    newest = sorted(entries, key=lambda n: (root / n).stat().st_mtime)[-1]
+    assert newest in packed
+
+    info = chunk.pack(tmp_path / "b", run, wheels, clips, cache=tmp_path / "back")
+    assert "jax_cache/jax_cache_00.tar" in info["files"]
+    with pytest.raises(chunk.ChunkError, match="no compile-cache tars"):
+        chunk.pack(tmp_path / "b2", run, wheels, clips, cache=tmp_path / "none")
+    home2 = tmp_path / "gpu2"
+    (home2 / "jax_cache").mkdir(parents=True)
+    (home2 / "jax_cache" / next(iter(entries))).write_bytes(b"already here")  # kept, not overwritten
+    chunk.unpack_bundle(tmp_path / "b", home2)
+    for name, data in list(entries.items())[1:]:
+        assert (home2 / "jax_cache" / name).read_bytes() == data
+    assert (home2 / "jax_cache" / next(iter(entries))).read_bytes() == b"already here"
+    assert chunk.main(["--home", str(home), "cache", str(tmp_path / "cli")]) == 0
+    assert (tmp_path / "cli" / "jax_cache_00.tar").is_file()
