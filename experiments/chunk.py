@@ -1,7 +1,7 @@
 """Grow one training run across short, preemptible GPU stretches: a detached chunk runner.
 
     python -m experiments.chunk start [--minutes M] [--artifact-minutes N] [--home DIR] [--wheels DIR]
-                                      [--source PATH] [--bundle DIR] [-- TRAIN ARGS...]
+                                      [--source PATH] [--bundle DIR] [--cache DIR] [-- TRAIN ARGS...]
     python -m experiments.chunk poll SECONDS [--snapshots] [--home DIR]
     python -m experiments.chunk snapshots DIR [--max-mb 60] [--actor ema|online|both] [--since N] [--home DIR]
     python -m experiments.chunk stop [SECONDS] [--snapshots] [--home DIR]
@@ -266,13 +266,20 @@ def absolute_paths(train_args: Sequence[str], cwd: Path | None = None) -> list[s
 
 def start(home: Path, minutes: float, artifact_minutes: float, train_args: Sequence[str],
           wheels: Path | None = None, source: Path | None = None, python: str = sys.executable,
-          bundle: Path | None = None) -> dict:
+          bundle: Path | None = None, cache: Path | None = None) -> dict:
     """``bundle`` (a ``pack`` folder): its site goes first on the train's PYTHONPATH, its clips are
-    ``STABLEMIMIC_LAFAN_DIR``, and without TRAIN ARGS or ``source`` its run is the one continued."""
+    ``STABLEMIMIC_LAFAN_DIR``, and without TRAIN ARGS or ``source`` its run is the one continued.
+    ``cache``: a folder of `pack_cache`'s tars (staged by an earlier call when bundle and cache
+    together are over what one call carries), unpacked into ``<home>/jax_cache`` first."""
     home.mkdir(parents=True, exist_ok=True)
     job = _read_job(home, missing_ok=True)
     if job and _alive(home, job):
         raise ChunkError(f"a chunk is already running (pid {job['pid']}, log {job['log']}); poll it or wait")
+    if cache is not None:
+        tars = sorted(cache.glob("jax_cache_*.tar")) if cache.is_dir() else []
+        if not tars:
+            raise ChunkError(f"{cache}: no compile-cache tars (jax_cache_*.tar, from `chunk cache DIR`)")
+        print(f"compile cache: {restore_cache(tars, home)} entries added to {home / CACHE_DIR} from {cache}", flush=True)
     site: list[Path] = []
     if bundle is not None:
         b = unpack_bundle(bundle, home)
@@ -945,6 +952,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     s.add_argument("--source", type=Path, help="continue this run / artifact instead of the newest found")
     s.add_argument("--bundle", type=Path, help="a `pack` folder: its packages, clips and (without --source or "
                                                "train args) its run")
+    s.add_argument("--cache", type=Path, help="a folder of jax_cache_<k>.tar (`chunk cache`) for the compile cache")
     p = sub.add_parser("poll", help="wait while the chunk runs, then print its state")
     p.add_argument("seconds", type=float)
     p.add_argument("--snapshots", action="store_true",
@@ -974,7 +982,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.verb == "start":
             if args.minutes <= 0 or args.artifact_minutes < 0:
                 raise ChunkError("--minutes must be > 0 and --artifact-minutes >= 0")
-            start(home, args.minutes, args.artifact_minutes, train_args, args.wheels, args.source, bundle=args.bundle)
+            start(home, args.minutes, args.artifact_minutes, train_args, args.wheels, args.source, bundle=args.bundle,
+                  cache=args.cache)
             return 0
         if train_args:
             raise ChunkError("train arguments after -- belong to `start`")

@@ -302,3 +302,31 @@ def test_compile_cache_travels_from_one_machine_to_the_next(parts, tmp_path):
     assert (home2 / "jax_cache" / next(iter(entries))).read_bytes() == b"already here"
     assert chunk.main(["--home", str(home), "cache", str(tmp_path / "cli")]) == 0
     assert (tmp_path / "cli" / "jax_cache_00.tar").is_file()
+
+
+def test_start_restores_a_staged_compile_cache_first(tmp_path, monkeypatch):
+    """``start --cache DIR``: the staged tars go into the home's cache before the train starts; a
+    folder without tars is one error and nothing starts."""
+    home = tmp_path / "gpu"
+    src = tmp_path / "old" / "jax_cache"
+    src.mkdir(parents=True)
+    (src / ("jit_train-" + "a" * 64 + "-cache")).write_bytes(b"program")
+    chunk.pack_cache(tmp_path / "old", tmp_path / "staged", stream=io.StringIO())
+    started = []
+
+    class Proc:
+        pid = 4242
+
+    def popen(cmd, **kw):
+        started.append(((home / "jax_cache").is_dir() and sorted(p.name for p in (home / "jax_cache").iterdir()), cmd))
+        return Proc()
+    monkeypatch.setattr(chunk, "ensure_packages", lambda *a, **k: [])
+    monkeypatch.setattr(chunk, "freeze_code", lambda h: tmp_path)
+    monkeypatch.setattr(chunk, "_gpu_name", lambda: None)
+    monkeypatch.setattr(chunk.subprocess, "Popen", popen)
+    with pytest.raises(chunk.ChunkError, match="no compile-cache tars"):
+        chunk.start(home, 1, 2, ["moe", "--out", str(tmp_path / "run")], cache=tmp_path / "empty")
+    assert not started
+    chunk.start(home, 1, 2, ["moe", "--out", str(tmp_path / "run")], cache=tmp_path / "staged")
+    assert started and started[0][0] == ["jit_train-" + "a" * 64 + "-cache"]
+    assert (home / "jax_cache" / ("jit_train-" + "a" * 64 + "-cache")).read_bytes() == b"program"
