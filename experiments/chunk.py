@@ -719,9 +719,10 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
 
 
 # ====================================================================== compile cache
-# A fresh GPU machine compiles the train's programs from scratch: 374-518 s of every stretch so
-# far (`time/compile_s`), a quarter of a 30-minute budget; a second chunk on the same machine with
-# JAX's persistent cache took 154 s. `cache DIR` brings the chunk's cache back (tars of one returned
+# A fresh GPU machine compiles the train's programs from scratch: 374-518 s in every stretch so
+# far (`time/compile_s`, summed over programs compiled side by side), up to a quarter of a 30-minute
+# budget; a second chunk on the same machine, with JAX's persistent cache, took 154 s. On the CPU a
+# cache carried this way took a smoke run's compile from 219 s to 48 s. `cache DIR` brings the chunk's cache back (tars of one returned
 # file each) and `pack --cache DIR` puts them into the next bundle, which `start` unpacks into the
 # chunk's cache folder. An entry hits only on the same code, shapes, jax/XLA version and device kind.
 CACHE_DIR = "jax_cache"
