@@ -35,8 +35,8 @@ the iteration, saves a checkpoint and the artifact, exits 143), then polls until
 end an arm whose ``watch`` warns (a ``pkill -f`` in the same device command matches that command's
 own shell and ends it).
 ``snapshots DIR`` puts the snapshot folders that fit one return (60 MiB; evenly spaced iterations
-when not all do) into ``DIR/snapshots_<k>.tar`` (at most 7 files of 16 MiB); ``--since N`` only those after iteration N (what an
-earlier call did not bring back).
+when not all do) into ``DIR/snapshots_<k>.tar`` (at most 7 files of 16 MiB); ``--since N`` only
+those after iteration N (what an earlier call did not bring back).
 ``collect DIR`` copies what must outlast the machine into DIR: ``artifact/`` (parts + manifest),
 ``metrics.csv``, ``config.json``, ``train_log_tail.txt`` and ``chunk.json`` (date, GPU, minutes,
 iterations from -> to; the row ``publish_policy`` adds to the policy's chunk table): at most 8
@@ -279,7 +279,8 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
         tars = sorted(cache.glob("jax_cache_*.tar")) if cache.is_dir() else []
         if not tars:
             raise ChunkError(f"{cache}: no compile-cache tars (jax_cache_*.tar, from `chunk cache DIR`)")
-        print(f"compile cache: {restore_cache(tars, home)} entries added to {home / CACHE_DIR} from {cache}", flush=True)
+        added = restore_cache(tars, home)
+        print(f"compile cache: {added} entries added to {home / CACHE_DIR} from {cache}", flush=True)
     site: list[Path] = []
     if bundle is not None:
         b = unpack_bundle(bundle, home)
@@ -722,9 +723,10 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
 # A fresh GPU machine compiles the train's programs from scratch: 374-518 s in every stretch so
 # far (`time/compile_s`, summed over programs compiled side by side), up to a quarter of a 30-minute
 # budget; a second chunk on the same machine, with JAX's persistent cache, took 154 s. On the CPU a
-# cache carried this way took a smoke run's compile from 219 s to 48 s. `cache DIR` brings the chunk's cache back (tars of one returned
-# file each) and `pack --cache DIR` puts them into the next bundle, which `start` unpacks into the
-# chunk's cache folder. An entry hits only on the same code, shapes, jax/XLA version and device kind.
+# cache carried this way took a smoke run's compile from 219 s to 48 s. `cache DIR` brings the
+# chunk's cache back (tars of one returned file each) and `pack --cache DIR` puts them into the next
+# bundle, which `start` unpacks into the chunk's cache folder. An entry hits only on the same code,
+# shapes, jax/XLA version and flags, and device kind.
 CACHE_DIR = "jax_cache"
 CACHE_TAR = "jax_cache_{:02d}.tar"
 
