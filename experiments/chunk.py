@@ -726,7 +726,9 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
 # cache carried this way took a smoke run's compile from 219 s to 48 s. `cache DIR` brings the
 # chunk's cache back (tars of one returned file each) and `pack --cache DIR` puts them into the next
 # bundle, which `start` unpacks into the chunk's cache folder. An entry hits only on the same code,
-# shapes, jax/XLA version and flags, and device kind.
+# shapes, jax/XLA version and flags, and device kind. With the 14 LAFAN1 clips the train's three
+# programs are 89-230 MB each (the motion library baked in as constants: over a returned file) unless
+# the train runs with JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=true (1.3-5.1 MB on the CPU).
 CACHE_DIR = "jax_cache"
 CACHE_TAR = "jax_cache_{:02d}.tar"
 
