@@ -276,10 +276,7 @@ def start(home: Path, minutes: float, artifact_minutes: float, train_args: Seque
     if job and _alive(home, job):
         raise ChunkError(f"a chunk is already running (pid {job['pid']}, log {job['log']}); poll it or wait")
     if cache is not None:
-        tars = sorted(cache.glob("jax_cache_*.tar")) if cache.is_dir() else []
-        if not tars:
-            raise ChunkError(f"{cache}: no compile-cache tars (jax_cache_*.tar, from `chunk cache DIR`)")
-        added = restore_cache(tars, home)
+        added = restore_cache(cache_tars(cache), home)
         print(f"compile cache: {added} entries added to {home / CACHE_DIR} from {cache}", flush=True)
     site: list[Path] = []
     if bundle is not None:
@@ -633,23 +630,44 @@ def snapshot(home: Path, job: dict, actors: Sequence[str] = SNAPSHOT_ACTORS, pyt
     return made
 
 
-def _tar_bytes(folder: Path) -> int:
-    """The bytes ``folder`` takes in a ustar: a 512-byte header per member, data padded to 512."""
-    return 512 + sum(512 + -(-f.stat().st_size // 512) * 512 for f in folder.iterdir() if f.is_file())
-
-
 def _file_tar_bytes(f: Path) -> int:
     """The bytes one file takes in a ustar: its header, its data padded to 512."""
     return 512 + -(-f.stat().st_size // 512) * 512
 
 
-def _parts(folders: list[Path], part_bytes: int, size=None) -> list[list[Path]] | None:
-    """``folders`` (or files, with ``size`` their `_file_tar_bytes`) in order, grouped into tars of
-    at most ``part_bytes`` each (None: one is over)."""
-    size = size or _tar_bytes
+def _tar_bytes(folder: Path) -> int:
+    """The bytes ``folder`` takes in a ustar: its own header and its files'."""
+    return 512 + sum(_file_tar_bytes(f) for f in folder.iterdir() if f.is_file())
+
+
+def _write_tars(parts: list[list[Path]], dest: Path, prefix: str, arcname, part_bytes: int,
+                fmt: int = tarfile.USTAR_FORMAT) -> list[Path]:
+    """One tar per part, ``dest/<prefix>_<k>.tar`` (the tars of an earlier pack with that prefix in
+    ``dest`` removed first: they are not this one's), each written aside, checked against
+    ``part_bytes`` (never hand back a file that cannot return) and renamed into place."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for old in dest.glob(f"{prefix}_*.tar"):
+        old.unlink()
+    tars = []
+    for n, part in enumerate(parts):
+        out = dest / f"{prefix}_{n:02d}.tar"
+        tmp = dest / f".{out.name}.tmp"
+        with tarfile.open(tmp, "w", format=fmt) as t:
+            for p in part:
+                t.add(p, arcname=arcname(p))
+        if (got := tmp.stat().st_size) > part_bytes:  # the count of the parts is wrong
+            tmp.unlink()
+            raise ChunkError(f"{out}: {got} bytes over {part_bytes}")
+        tmp.rename(out)
+        tars.append(out)
+    return tars
+
+
+def _parts(folders: list[Path], part_bytes: int) -> list[list[Path]] | None:
+    """``folders`` in order, grouped into tars of at most ``part_bytes`` each (None: one is over)."""
     parts, cur, used = [], [], 0
     for d in folders:
-        b = size(d)
+        b = _tar_bytes(d)
         if b + TAR_END_BYTES > part_bytes:
             return None
         if cur and used + b + TAR_END_BYTES > part_bytes:
@@ -695,22 +713,9 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
         k -= 1
     if k == 0:
         raise ChunkError(f"one snapshot is over {min(max_bytes, part_bytes) / 2**20:.1f} MiB; nothing packed")
-    dest.mkdir(parents=True, exist_ok=True)
-    for old in dest.glob("snapshots_*.tar"):  # a file left from an earlier pack in DIR is not this one's
-        old.unlink()
-    tars, names = [], []
-    for n, part in enumerate(parts):
-        out = dest / f"snapshots_{n:02d}.tar"
-        tmp = dest / f".{out.name}.tmp"
-        with tarfile.open(tmp, "w", format=tarfile.USTAR_FORMAT) as t:  # no pax headers: sizes as counted
-            for d in part:
-                t.add(d, arcname=d.name)
-        if (got := tmp.stat().st_size) > part_bytes:  # the count above is wrong: never hand back a file that cannot return
-            tmp.unlink()
-            raise ChunkError(f"{out}: {got} bytes over {part_bytes}")
-        tmp.rename(out)
-        tars.append(out)
-        names += [d.name for d in part]
+    # ustar: no pax headers, so the sizes are as `_tar_bytes` counts them
+    tars = _write_tars(parts, dest, "snapshots", lambda d: d.name, part_bytes)
+    names = [d.name for part in parts for d in part]
     left = [f"it{i:06d}" for i in its if i not in pick]
     total = sum(t.stat().st_size for t in tars)
     print(f"packed {len(names)} snapshot folders into {len(tars)} tar(s) in {dest} ({total / 2**20:.1f} MiB): "
@@ -730,7 +735,6 @@ def pack_snapshots(home: Path, dest: Path, max_bytes: int = CALL_BYTES_FOR_SNAPS
 # programs are 89-230 MB each (the motion library baked in as constants: over a returned file) unless
 # the train runs with JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=true (1.3-5.1 MB on the CPU).
 CACHE_DIR = "jax_cache"
-CACHE_TAR = "jax_cache_{:02d}.tar"
 
 
 def _cache_entry_bytes(f: Path) -> int:
@@ -750,38 +754,39 @@ def pack_cache(home: Path, dest: Path, part_bytes: int = MAX_FILE_BYTES, max_par
         if root.is_dir() else []
     if not files:
         raise ChunkError(f"{root}: no compile-cache entries (a chunk writes them once its first compile ends)")
-    keep, left = [], []
-    for f in files:  # newest first: the entries of this code's programs
-        if _cache_entry_bytes(f) + TAR_END_BYTES > part_bytes:
+    # newest first (the entries of this code's programs), filled into the parts in order, as
+    # `_parts` would: an entry goes into the last part, or opens a new one while there are parts left
+    parts, used, left = [], 0, []
+    for f in files:
+        b = _cache_entry_bytes(f)
+        if b + TAR_END_BYTES > part_bytes:
             left.append(f)
-            continue
-        parts = _parts(keep + [f], part_bytes, size=_cache_entry_bytes)
-        if parts is not None and len(parts) <= max_parts:
-            keep.append(f)
+        elif parts and used + b + TAR_END_BYTES <= part_bytes:
+            parts[-1].append(f)
+            used += b
+        elif len(parts) < max_parts:
+            parts.append([f])
+            used = b
         else:
             left.append(f)
-    if not keep:
+    if not parts:
         raise ChunkError(f"{root}: every entry is over {part_bytes / 2**20:.1f} MiB; nothing packed")
-    dest.mkdir(parents=True, exist_ok=True)
-    for old in dest.glob("jax_cache_*.tar"):
-        old.unlink()
-    tars = []
-    for n, part in enumerate(_parts(keep, part_bytes, size=_cache_entry_bytes)):
-        out = dest / CACHE_TAR.format(n)
-        tmp = dest / f".{out.name}.tmp"
-        with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as t:
-            for f in part:
-                t.add(f, arcname=str(f.relative_to(root)))
-        if (got := tmp.stat().st_size) > part_bytes:
-            tmp.unlink()
-            raise ChunkError(f"{out}: {got} bytes over {part_bytes}")
-        tmp.rename(out)
-        tars.append(out)
+    tars = _write_tars(parts, dest, CACHE_DIR, lambda f: str(f.relative_to(root)), part_bytes,
+                       fmt=tarfile.GNU_FORMAT)
+    keep = [f for part in parts for f in part]
     total = sum(t.stat().st_size for t in tars)
     print(f"packed {len(keep)} compile-cache entries into {len(tars)} tar(s) in {dest} ({total / 2**20:.1f} MiB)"
           + (f"; left out {len(left)} ({sum(f.stat().st_size for f in left) / 2**20:.1f} MiB, over what one "
              "return brings)" if left else ""), file=stream, flush=True)
     return tars, [str(f.relative_to(root)) for f in left]
+
+
+def cache_tars(folder: Path) -> list[Path]:
+    """The `pack_cache` tars in ``folder`` (one error if there are none)."""
+    tars = sorted(folder.glob(f"{CACHE_DIR}_*.tar")) if folder.is_dir() else []
+    if not tars:
+        raise ChunkError(f"{folder}: no compile-cache tars (jax_cache_*.tar, from `chunk cache DIR`)")
+    return tars
 
 
 def restore_cache(tars: Sequence[Path], home: Path) -> int:
@@ -853,10 +858,8 @@ def pack(dest: Path, source: Path, wheels: Path, clips: Path, python: str = sys.
     if art is None:
         raise ChunkError(f"{source}: no resume artifact (artifact/manifest.json) to pack")
     _, manifest = read_manifest(art)  # every part's size and sha256
-    cache_tars = sorted(cache.glob("jax_cache_*.tar")) if cache is not None and cache.is_dir() else []
-    if cache is not None and not cache_tars:
-        raise ChunkError(f"{cache}: no compile-cache tars (jax_cache_*.tar, from `chunk cache DIR`)")
-    for tar in cache_tars:
+    carried = cache_tars(cache) if cache is not None else []
+    for tar in carried:
         try:
             with tarfile.open(tar) as t:
                 t.getmembers()
@@ -884,7 +887,7 @@ def pack(dest: Path, source: Path, wheels: Path, clips: Path, python: str = sys.
     folder = art.parent if art.name == "artifact" else None
     if folder is not None and (folder / "config.json").is_file():
         shutil.copy2(folder / "config.json", tmp / name / "config.json")
-    for tar in cache_tars:
+    for tar in carried:
         (tmp / CACHE_DIR).mkdir(exist_ok=True)
         shutil.copy2(tar, tmp / CACHE_DIR / tar.name)
     files = sorted(p for p in tmp.rglob("*") if p.is_file())
